@@ -26,7 +26,9 @@ def push_button_shaped_reward(gripper_position, button_position, press_amount) -
     Reach Target's shaped reward is the negative gripper-to-target distance; Push Button adds how far
     the button is pressed: ``-||gripper - button||_2 + press_amount``.
     """
-    distance = np.linalg.norm(np.asarray(gripper_position, np.float64) - np.asarray(button_position, np.float64))
+    distance = np.linalg.norm(
+        np.asarray(gripper_position, np.float64) - np.asarray(button_position, np.float64)
+    )
     return float(-distance + float(press_amount))
 
 
@@ -113,12 +115,14 @@ class RLBenchEnv(gym.Env):
         # PushButton keeps the button's joint and its pressed-down range; the press magnitude is how
         # far the joint has moved towards the press.
         press = abs(float(task.target_button_joint.get_joint_position()))
-        return push_button_shaped_reward(observation.gripper_pose[:3], task.target_button.get_position(), press)
+        return push_button_shaped_reward(
+            observation.gripper_pose[:3], task.target_button.get_position(), press
+        )
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
-            np.random.seed(seed)  # RLBench samples task variations from numpy's global generator
+            np.random.seed(seed)  # noqa: NPY002 - RLBench samples task variations from numpy's global generator
         _, observation = self._task.reset()
         self._step = 0
         self._frame = np.asarray(observation.front_rgb, dtype=np.uint8)

@@ -1,0 +1,175 @@
+"""Every hyperparameter in one place, with the paper's values as defaults (SPEC §2-§5, §9)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+@dataclass
+class MWMConfig:
+    """Hyperparameters of MWM (and of the DreamerV2 baseline, which shares the RSSM and behaviour).
+
+    Defaults are the paper's Meta-World settings; :func:`get_config` applies a suite preset.
+    Units: ``learning_starts``, ``train_every`` and ``buffer_size`` count policy steps.
+    """
+
+    # --- Autoencoder (SPEC §2) ---
+    image_size: int = 64
+    """Frame height and width."""
+    patch_size: int = 8
+    """Token grid cell: 64x64 frames give an 8x8 grid of 64 tokens."""
+    stem_channels: tuple[int, ...] = (32, 64, 128)
+    """Channels of the three 4x4 stride-2 convs of the stem (then a 1x1 conv to ``ae_width``)."""
+    ae_width: int = 256
+    ae_depth: int = 4
+    ae_heads: int = 4
+    ae_decoder_width: int = 256
+    ae_decoder_depth: int = 3
+    ae_decoder_heads: int = 4
+    mlp_ratio: float = 4.0
+    mask_ratio: float = 0.75
+    """Fraction of conv tokens dropped per frame in the AE update (0 gives a plain autoencoder)."""
+    ae_reward_head: bool = True
+    """Predict the frame's reward from the AE's reward token (appendix L)."""
+    ae_reward_scale: float = 1.0
+    ae_lr: float = 3e-4
+    ae_weight_decay: float = 1e-6
+    """Applied to every AE parameter (the authors' default pattern ``.*``)."""
+    ae_warmup: int = 2500
+    ae_batch_size: int = 1024
+    """Frames per AE update (the official code: 32 sequences x 32 frames)."""
+    ae_init_updates: int = 5000
+    """AE-only updates right after random exploration."""
+
+    # --- World model (SPEC §3) ---
+    wm_width: int = 128
+    wm_depth: int = 2
+    wm_heads: int = 4
+    wm_decoder_depth: int = 2
+    wm_decoder_heads: int = 4
+    deter: int = 1024
+    hidden: int = 1024
+    stoch: int = 32
+    classes: int = 32
+    img_in_activation: bool = False
+    """ELU after the prior's input layer: DreamerV2 has it, the authors' MWM code does not."""
+    units: int = 512
+    """Width of the reward, discount, actor and critic MLPs."""
+    mlp_layers: int = 4
+    discount_head: bool = False
+    """Predict episode continuation (RLBench, with early termination)."""
+    kl_balance: float = 0.8
+    kl_scale: float = 1.0
+    free_bits: float = 0.01
+    free_bits_per_element: bool = True
+    """MWM clips each (batch, time) KL at ``free_bits``; DreamerV2 clips the batch mean."""
+    model_lr: float = 3e-4
+    model_weight_decay: float = 1e-6
+    """Applied to weight matrices only (the authors' ``kernel`` pattern)."""
+    batch_size: int = 50
+    """World-model batch: sequences per update."""
+    batch_length: int = 50
+    """World-model batch: steps per sequence."""
+
+    # --- Behaviour (SPEC §4) ---
+    horizon: int = 15
+    gamma: float = 0.99
+    lambda_: float = 0.95
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    ac_weight_decay: float = 1e-6
+    actor_entropy: float = 1e-4
+    actor_min_std: float = 0.1
+    actor_max_std: float = 1.0
+    target_update_every: int = 100
+    reward_norm_momentum: float | None = 0.99
+    """Imagined rewards divided by a running mean of their magnitude; ``None`` turns it off (DMC)."""
+
+    # --- Optimisers (all four) ---
+    adam_eps: float = 1e-5
+    grad_clip: float = 100.0
+
+    # --- Schedule and replay (SPEC §5) ---
+    learning_starts: int = 5000
+    train_every: int = 5
+    buffer_size: int = 2_000_000
+    prioritize_ends: bool = True
+
+    # --- DreamerV2 baseline only (SPEC §9) ---
+    cnn_depth: int = 48
+    """Channels of DreamerV2's first conv (then x2, x4, x8)."""
+
+    # --- Precision ---
+    amp: str = "none"
+    """Autocast dtype for the updates: ``"none"``, ``"bf16"`` or ``"fp16"`` (CUDA, with a GradScaler)."""
+
+    # Extra, free-form notes kept with a saved model (e.g. the preset name).
+    preset: str = field(default="metaworld")
+
+    def replace(self, **overrides) -> MWMConfig:
+        """A copy with ``overrides`` applied; unknown names are an error."""
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise TypeError(f"Unknown MWM option(s) {unknown}; known options: {sorted(known)}")
+        return dataclasses.replace(self, **overrides)
+
+    @property
+    def grid(self) -> int:
+        """Token grid side (8 for 64x64 frames)."""
+        return self.image_size // self.patch_size
+
+    @property
+    def feature_size(self) -> int:
+        """RSSM feature size F = S*K + deter."""
+        return self.stoch * self.classes + self.deter
+
+
+# Suite presets differ from the defaults exactly where the paper and SPEC say (Table 1).
+PRESETS: dict[str, dict] = {
+    "metaworld": {},
+    "dmc": {"batch_size": 16, "reward_norm_momentum": None, "prioritize_ends": False},
+    "rlbench": {"kl_scale": 0.1, "free_bits": 0.1, "discount_head": True},
+    # Small widths and depths for tests and CPU demos; the paper's structure is unchanged.
+    "tiny": {
+        "stem_channels": (8, 16, 32),
+        "ae_width": 32,
+        "ae_depth": 1,
+        "ae_heads": 2,
+        "ae_decoder_width": 32,
+        "ae_decoder_depth": 1,
+        "ae_decoder_heads": 2,
+        "ae_warmup": 20,
+        "ae_batch_size": 64,
+        "ae_init_updates": 100,
+        "wm_width": 32,
+        "wm_depth": 1,
+        "wm_heads": 2,
+        "wm_decoder_depth": 1,
+        "wm_decoder_heads": 2,
+        "deter": 64,
+        "hidden": 64,
+        "stoch": 8,
+        "classes": 8,
+        "units": 64,
+        "mlp_layers": 2,
+        "batch_size": 8,
+        "batch_length": 16,
+        "horizon": 10,
+        "actor_lr": 3e-4,
+        "critic_lr": 3e-4,
+        "target_update_every": 20,
+        "learning_starts": 500,
+        "train_every": 2,
+        "buffer_size": 50_000,
+        "cnn_depth": 8,
+    },
+}
+
+
+def get_config(preset: str = "metaworld", **overrides) -> MWMConfig:
+    """The config of a suite preset (``metaworld``, ``dmc``, ``rlbench``, ``tiny``) with overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    return MWMConfig(preset=preset).replace(**PRESETS[preset]).replace(**overrides)

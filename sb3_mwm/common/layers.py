@@ -1,0 +1,123 @@
+"""Building blocks: TensorFlow-style initialisation, MLPs, ViT blocks, 2-D sin-cos positions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def init_dense(layer: nn.Linear) -> nn.Linear:
+    """Glorot-uniform weights and zero bias: Keras' default, used by the authors' code."""
+    nn.init.xavier_uniform_(layer.weight)
+    if layer.bias is not None:
+        nn.init.zeros_(layer.bias)
+    return layer
+
+
+def init_output(layer: nn.Linear, scale: float = 0.1) -> nn.Linear:
+    """VarianceScaling(scale, fan_avg, uniform): the authors' init of distribution heads (outscale 0.1)."""
+    fan_avg = (layer.in_features + layer.out_features) / 2
+    limit = math.sqrt(3.0 * scale / fan_avg)
+    nn.init.uniform_(layer.weight, -limit, limit)
+    if layer.bias is not None:
+        nn.init.zeros_(layer.bias)
+    return layer
+
+
+class MLP(nn.Module):
+    """``layers`` dense ELU layers of ``units``, then a linear output initialised at scale 0.1."""
+
+    def __init__(self, in_dim: int, out_dim: int, units: int, layers: int, out_scale: float = 0.1):
+        super().__init__()
+        hidden: list[nn.Module] = []
+        for i in range(layers):
+            hidden += [init_dense(nn.Linear(in_dim if i == 0 else units, units)), nn.ELU()]
+        self.hidden = nn.Sequential(*hidden)
+        self.out = init_output(nn.Linear(units if layers else in_dim, out_dim), out_scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.hidden(x))
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention on ``scaled_dot_product_attention`` (fused kernels where available)."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"width {dim} is not divisible by {heads} heads")
+        self.heads = heads
+        self.qkv = init_dense(nn.Linear(dim, 3 * dim))
+        self.proj = init_dense(nn.Linear(dim, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        batch, tokens, dim = x.shape  # (B, N, D)
+        qkv = self.qkv(x).view(batch, tokens, 3, self.heads, dim // self.heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])  # (B, heads, N, D/heads)
+        return self.proj(out.transpose(1, 2).reshape(batch, tokens, dim))
+
+
+class ViTBlock(nn.Module):
+    """Pre-LayerNorm transformer block (tfimm's ViTBlock): attention and GELU MLP, each residual."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = Attention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(
+            init_dense(nn.Linear(dim, hidden)), nn.GELU(), init_dense(nn.Linear(hidden, dim))
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+class ViT(nn.Module):
+    """A stack of ``depth`` ViT blocks followed by a final LayerNorm."""
+
+    def __init__(self, dim: int, depth: int, heads: int, mlp_ratio: float = 4.0):
+        super().__init__()
+        self.blocks = nn.ModuleList(ViTBlock(dim, heads, mlp_ratio) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim, eps=1e-6)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for block in self.blocks:
+            x = block(x)
+        return self.norm(x)
+
+
+def _sincos_1d(dim: int, positions: np.ndarray) -> np.ndarray:
+    omega = 1.0 / 10000 ** (np.arange(dim // 2, dtype=np.float64) / (dim / 2.0))
+    angles = np.einsum("m,d->md", positions.reshape(-1), omega)
+    return np.concatenate([np.sin(angles), np.cos(angles)], axis=1)
+
+
+def sincos_2d(dim: int, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """MAE's fixed 2-D sin-cos positions: ``(grid*grid, dim)`` patch positions and the corner position.
+
+    As in the authors' ``mae_utils``, the table is built on a ``(grid+1) x (grid+1)`` lattice: patches
+    take the ``grid x grid`` crop and the extra token (reward, or the moved CLS) takes the corner
+    ``(grid, grid)``.
+    """
+    if dim % 4:
+        raise ValueError(f"sin-cos positions need a width divisible by 4, got {dim}")
+    size = grid + 1
+    ys, xs = np.meshgrid(np.arange(size, dtype=np.float64), np.arange(size, dtype=np.float64), indexing="ij")
+    table = np.concatenate([_sincos_1d(dim // 2, xs), _sincos_1d(dim // 2, ys)], axis=1).reshape(
+        size, size, dim
+    )
+    patches = torch.tensor(table[:grid, :grid].reshape(grid * grid, dim), dtype=torch.float32)
+    corner = torch.tensor(table[grid, grid], dtype=torch.float32)
+    return patches, corner
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of parameters of ``module``."""
+    return sum(p.numel() for p in module.parameters())

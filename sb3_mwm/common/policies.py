@@ -1,0 +1,206 @@
+"""The policy base shared by MWM and DreamerV2: every network, the four optimisers, recurrent acting."""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+
+from sb3_mwm.common.behavior import ActorCritic
+from sb3_mwm.common.config import MWMConfig
+from sb3_mwm.common.optim import ModuleOptimizer
+from sb3_mwm.common.rssm import State, flatten_state
+from sb3_mwm.common.world_model import WorldModel
+
+# What ``predict`` carries between calls, per env: (deter (n, deter), stoch (n, S*K), prev_action (n, A)).
+RecurrentState = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def image_shape(observation_space: spaces.Space, image_key: str | None) -> tuple[int, ...]:
+    """The (C, H, W) or (H, W, C) shape of the image in ``observation_space``."""
+    space = observation_space[image_key] if image_key is not None else observation_space
+    return tuple(space.shape)
+
+
+class DreamerPolicy(BasePolicy):
+    """Holds the world model, actor, critic and target critic, and their optimisers.
+
+    Subclasses build the world model (:meth:`build_world_model`) and say what it encodes
+    (:meth:`model_inputs`). Frames arrive channel-first as uint8 and are normalised on the device.
+
+    :param observation_space: a (3, 64, 64) uint8 Box, or a Dict holding one under ``image_key``.
+    :param action_space: a Box; actions are produced in [-1, 1] and rescaled to its bounds.
+    :param lr_schedule: unused (each optimiser has its own rate in ``config``); SB3 passes it.
+    :param config: every hyperparameter.
+    :param image_key: the image entry of a Dict observation space.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule=None,
+        config: MWMConfig | None = None,
+        image_key: str | None = None,
+    ):
+        super().__init__(observation_space, action_space, squash_output=True)
+        self.config = config if config is not None else MWMConfig()
+        self.image_key = image_key
+        if self.config.amp not in ("none", "bf16"):
+            raise ValueError(f"amp must be 'none' or 'bf16', got {self.config.amp!r}")
+        self.action_dim = int(np.prod(action_space.shape))
+        self.world_model = self.build_world_model()
+        self.actor_critic = ActorCritic(self.world_model.rssm.feature_size, self.action_dim, self.config)
+        self.build_optimizers()
+
+    # --- construction (subclasses extend) ---
+    def build_world_model(self) -> WorldModel:
+        """The world model; subclasses choose its encoder and decoder."""
+        raise NotImplementedError
+
+    def build_optimizers(self) -> None:
+        """The world-model, actor and critic optimisers (SPEC §3-§4)."""
+        config = self.config
+        common = {"eps": config.adam_eps, "clip": config.grad_clip}
+        self.model_optimizer = ModuleOptimizer(
+            "model", [self.world_model], config.model_lr, weight_decay=config.model_weight_decay, **common
+        )
+        self.actor_optimizer = ModuleOptimizer(
+            "actor", [self.actor_critic.actor], config.actor_lr, weight_decay=config.ac_weight_decay, **common
+        )
+        self.critic_optimizer = ModuleOptimizer(
+            "critic",
+            [self.actor_critic.critic],
+            config.critic_lr,
+            weight_decay=config.ac_weight_decay,
+            **common,
+        )
+
+    @classmethod
+    def optimizer_names(cls) -> list[str]:
+        """Attribute names of the optimisers (saved by the algorithm)."""
+        return ["model_optimizer", "actor_optimizer", "critic_optimizer"]
+
+    def _get_constructor_parameters(self) -> dict:
+        data = super()._get_constructor_parameters()
+        data.update(config=self.config, image_key=self.image_key)
+        return data
+
+    # --- helpers ---
+    def autocast(self):
+        """bf16 autocast when ``config.amp == "bf16"``, else nothing."""
+        if self.config.amp == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, C, H, W) uint8 frames -> (world-model inputs, reconstruction targets)."""
+        raise NotImplementedError
+
+    def embed_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B, T, C, H, W) uint8 frames -> (B, T, E) RSSM embeddings (no gradient)."""
+        with torch.no_grad():
+            return self.world_model.encoder(self.model_inputs(frames)[0])
+
+    # --- updates (each returns detached scalar metrics; no host sync besides the finite check) ---
+    def world_model_update(self, batch: dict[str, torch.Tensor]) -> tuple[State, dict[str, torch.Tensor]]:
+        """One world-model step on a (B, T) batch -> (detached posterior states, metrics)."""
+        inputs, target = self.model_inputs(batch["observation"])
+        with self.autocast():
+            loss, post, metrics = self.world_model.loss(
+                inputs, target, batch["action"], batch["reward"], batch["is_first"], batch["is_terminal"]
+            )
+        metrics.update(self.model_optimizer.step(loss))
+        return {key: value.detach() for key, value in post.items()}, metrics
+
+    def behavior_update(
+        self, post: State, is_terminal: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """One actor and one critic step from every posterior state of the world-model batch."""
+        start = flatten_state(post)  # (B*T, ...) start states, already detached
+        terminal = is_terminal.flatten() if is_terminal is not None else None
+        with self.autocast():
+            actor_loss, critic_loss, metrics = self.actor_critic.losses(self.world_model, start, terminal)
+        metrics.update(self.actor_optimizer.step(actor_loss))
+        metrics.update(self.critic_optimizer.step(critic_loss))
+        self.actor_critic.update_target()
+        return metrics
+
+    # --- acting ---
+    def initial_state(self, n_envs: int) -> RecurrentState:
+        """Zero recurrent state for ``n_envs`` envs."""
+        rssm = self.world_model.rssm
+        return (
+            np.zeros((n_envs, rssm.deter), np.float32),
+            np.zeros((n_envs, rssm.stoch * rssm.classes), np.float32),
+            np.zeros((n_envs, self.action_dim), np.float32),
+        )
+
+    @torch.no_grad()
+    def act(
+        self, frames: torch.Tensor, state: RecurrentState, is_first: np.ndarray, deterministic: bool
+    ) -> tuple[np.ndarray, RecurrentState]:
+        """One filtering step and an action in [-1, 1] for (n, C, H, W) uint8 frames."""
+        deter, stoch, prev_action = (torch.as_tensor(x, device=self.device) for x in state)
+        first = torch.as_tensor(np.asarray(is_first, np.float32), device=self.device)
+        embed = self.embed_frames(frames[:, None])[:, 0]  # (n, E)
+        rssm = self.world_model.rssm
+        # The posterior is sampled while acting, as the authors' code does (eval_state_mean False).
+        post, _ = rssm.obs_step(
+            {"deter": deter, "stoch": stoch, "logits": stoch.view(-1, rssm.stoch, rssm.classes)},
+            prev_action,
+            embed,
+            first,
+        )
+        policy = self.actor_critic.actor(rssm.feature(post))
+        action = policy.mode() if deterministic else policy.rsample()
+        new_state = (post["deter"].cpu().numpy(), post["stoch"].cpu().numpy(), action.cpu().numpy())
+        return new_state[2].copy(), new_state
+
+    def frames_from_obs(self, observation) -> tuple[torch.Tensor, bool]:
+        """SB3 observations (HWC or CHW, one or batched, Dict or Box) -> ((n, C, H, W) uint8, vectorized)."""
+        tensor, vectorized = self.obs_to_tensor(observation)
+        if isinstance(tensor, dict):
+            tensor = tensor[self.image_key]
+        return tensor, vectorized
+
+    def predict(
+        self,
+        observation,
+        state: RecurrentState | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, RecurrentState]:
+        """Actions for observations, carrying the RSSM state like sb3-contrib's RecurrentPPO.
+
+        ``state`` is ``(deter, stoch, prev_action)`` per env (``None`` starts fresh); envs whose
+        ``episode_start`` is set restart from the zero state.
+        """
+        self.set_training_mode(False)
+        frames, vectorized = self.frames_from_obs(observation)
+        n_envs = frames.shape[0]
+        if state is None:
+            state = self.initial_state(n_envs)
+            episode_start = np.ones(n_envs, bool)
+        if episode_start is None:
+            episode_start = np.zeros(n_envs, bool)
+        actions, state = self.act(frames, state, np.asarray(episode_start).reshape(n_envs), deterministic)
+        actions = self.unscale_action(actions.reshape((-1, *self.action_space.shape)))
+        actions = np.clip(actions, self.action_space.low, self.action_space.high)
+        if not vectorized:
+            actions = actions.squeeze(0)
+        return actions, state
+
+    def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """Stateless prediction (a fresh RSSM state): prefer :meth:`predict`, which carries the state."""
+        frames = observation[self.image_key] if isinstance(observation, dict) else observation
+        actions, _ = self.act(
+            frames, self.initial_state(frames.shape[0]), np.ones(frames.shape[0]), deterministic
+        )
+        return torch.as_tensor(actions, device=self.device)
+
+    def forward(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        return self._predict(observation, deterministic)

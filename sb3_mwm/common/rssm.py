@@ -1,0 +1,162 @@
+"""DreamerV2's recurrent state-space model with discrete latents (SPEC §3)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from sb3_mwm.common.distributions import categorical_kl, one_hot_mode, sample_one_hot_straight_through
+from sb3_mwm.common.layers import init_dense
+
+# A model state is a dict of tensors: deter (..., deter), stoch (..., S*K) one-hot, logits (..., S, K).
+State = dict[str, torch.Tensor]
+
+
+class LayerNormGRUCell(nn.Module):
+    """DreamerV2's GRU: one dense layer on [x, h], LayerNorm, update gate biased by -1."""
+
+    def __init__(self, in_dim: int, size: int, update_bias: float = -1.0):
+        super().__init__()
+        self.size, self.update_bias = size, update_bias
+        self.layer = init_dense(nn.Linear(in_dim + size, 3 * size, bias=False))
+        self.norm = nn.LayerNorm(3 * size, eps=1e-3)
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        parts = self.norm(self.layer(torch.cat([x, h], -1)))
+        reset, cand, update = parts.split(self.size, -1)
+        cand = torch.tanh(torch.sigmoid(reset) * cand)
+        update = torch.sigmoid(update + self.update_bias)
+        return update * cand + (1 - update) * h
+
+
+class RSSM(nn.Module):
+    """Recurrent state-space model: deterministic GRU path plus S categorical variables of K classes.
+
+    ``img_step`` is the prior p(s_t | s_{t-1}, a_{t-1}); ``obs_step`` the posterior
+    q(s_t | s_{t-1}, a_{t-1}, e_t) from an observation embedding e_t. States reset to zeros where
+    ``is_first`` is set.
+
+    :param embed_dim: size E of the observation embedding.
+    :param action_dim: size A of the action.
+    :param deter: GRU state size.
+    :param hidden: width of the input and output layers.
+    :param stoch: number S of categorical variables.
+    :param classes: classes K per variable.
+    :param img_in_activation: ELU after the prior's input layer (DreamerV2: yes; MWM's code: no).
+    """
+
+    def __init__(
+        self,
+        embed_dim: int,
+        action_dim: int,
+        deter: int = 1024,
+        hidden: int = 1024,
+        stoch: int = 32,
+        classes: int = 32,
+        img_in_activation: bool = False,
+    ):
+        super().__init__()
+        self.deter, self.stoch, self.classes = deter, stoch, classes
+        self.img_in = init_dense(nn.Linear(stoch * classes + action_dim, hidden))
+        self.img_in_act = nn.ELU() if img_in_activation else nn.Identity()
+        self.gru = LayerNormGRUCell(hidden, deter)
+        self.img_out = nn.Sequential(init_dense(nn.Linear(deter, hidden)), nn.ELU())
+        self.prior_logits = init_dense(nn.Linear(hidden, stoch * classes))
+        self.obs_out = nn.Sequential(init_dense(nn.Linear(deter + embed_dim, hidden)), nn.ELU())
+        self.post_logits = init_dense(nn.Linear(hidden, stoch * classes))
+
+    @property
+    def feature_size(self) -> int:
+        """F = S*K + deter."""
+        return self.stoch * self.classes + self.deter
+
+    def initial(self, batch: int, device: torch.device | str, dtype=torch.float32) -> State:
+        """The all-zero start state of ``batch`` sequences."""
+        return {
+            "deter": torch.zeros(batch, self.deter, device=device, dtype=dtype),
+            "stoch": torch.zeros(batch, self.stoch * self.classes, device=device, dtype=dtype),
+            "logits": torch.zeros(batch, self.stoch, self.classes, device=device, dtype=dtype),
+        }
+
+    def feature(self, state: State) -> torch.Tensor:
+        """concat(stoch, deter): (..., F)."""
+        return torch.cat([state["stoch"], state["deter"]], -1)
+
+    def _stochastic(self, logits: torch.Tensor, sample: bool) -> torch.Tensor:
+        logits = logits.unflatten(-1, (self.stoch, self.classes))  # (B, S, K)
+        one_hot = sample_one_hot_straight_through(logits) if sample else one_hot_mode(logits)
+        return logits, one_hot.flatten(-2)
+
+    def img_step(self, state: State, action: torch.Tensor, sample: bool = True) -> State:
+        """Prior step: (B, ...) state and (B, A) action -> next (B, ...) state."""
+        x = self.img_in_act(self.img_in(torch.cat([state["stoch"], action], -1)))
+        deter = self.gru(x, state["deter"])
+        logits, stoch = self._stochastic(self.prior_logits(self.img_out(deter)), sample)
+        return {"deter": deter, "stoch": stoch, "logits": logits}
+
+    def obs_step(
+        self,
+        state: State,
+        action: torch.Tensor,
+        embed: torch.Tensor,
+        is_first: torch.Tensor,
+        sample: bool = True,
+    ) -> tuple[State, State]:
+        """Posterior step: returns (posterior, prior), each a (B, ...) state."""
+        keep = (1.0 - is_first.to(action.dtype)).unsqueeze(-1)  # (B, 1): zero the state at episode starts
+        state = {
+            key: value * (keep if value.ndim == 2 else keep.unsqueeze(-1)) for key, value in state.items()
+        }
+        prior = self.img_step(state, action * keep, sample)
+        logits, stoch = self._stochastic(
+            self.post_logits(self.obs_out(torch.cat([prior["deter"], embed], -1))), sample
+        )
+        return {"deter": prior["deter"], "stoch": stoch, "logits": logits}, prior
+
+    def observe(
+        self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor, state: State | None = None
+    ) -> tuple[State, State]:
+        """Filter (B, T, E) embeddings, (B, T, A) previous actions and (B, T) flags -> (B, T, ...) states."""
+        if state is None:
+            state = self.initial(embed.shape[0], embed.device, embed.dtype)
+        posts, priors = [], []
+        for t in range(embed.shape[1]):
+            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t])
+            posts.append(state)
+            priors.append(prior)
+        return _stack(posts), _stack(priors)
+
+    def imagine(self, action: torch.Tensor, state: State) -> State:
+        """Open-loop prediction: (B, T, A) actions from a (B, ...) state -> (B, T, ...) prior states."""
+        priors = []
+        for t in range(action.shape[1]):
+            state = self.img_step(state, action[:, t])
+            priors.append(state)
+        return _stack(priors)
+
+    def kl_loss(
+        self, post: State, prior: State, balance: float, scale: float, free: float, per_element: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Balanced KL (paper eq. 14's beta term) -> (loss, mean KL value).
+
+        ``balance`` of the gradient trains the prior towards sg(posterior), the rest regularises the
+        posterior towards sg(prior). Free bits clip each (b, t) value (MWM) or the mean (DreamerV2).
+        """
+        value = categorical_kl(post["logits"], prior["logits"])  # (B, T)
+        prior_term = categorical_kl(post["logits"].detach(), prior["logits"])
+        post_term = categorical_kl(post["logits"], prior["logits"].detach())
+        loss = balance * prior_term + (1 - balance) * post_term
+        if per_element:
+            loss = torch.clamp(scale * loss, min=free).mean()
+        else:
+            loss = scale * torch.clamp(loss.mean(), min=free)
+        return loss, value.mean()
+
+
+def _stack(states: list[State]) -> State:
+    return {key: torch.stack([s[key] for s in states], 1) for key in states[0]}
+
+
+def flatten_state(state: State) -> State:
+    """(B, T, ...) -> (B*T, ...) states."""
+    return {key: value.flatten(0, 1) for key, value in state.items()}

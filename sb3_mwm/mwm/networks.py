@@ -1,0 +1,64 @@
+"""The world model's ViT encoder and decoder over autoencoder tokens (SPEC §3, appendix E.2)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from sb3_mwm.common.config import MWMConfig
+from sb3_mwm.common.layers import ViT, init_dense, sincos_2d
+
+
+def _token_positions(width: int, grid: int) -> torch.Tensor:
+    # Token order follows the autoencoder's z^{c,0}: CLS first, then the 64 grid tokens. The authors
+    # move CLS to the end and give it the corner position; with full attention the order is moot,
+    # so CLS keeps its slot and takes the corner position.
+    patches, corner = sincos_2d(width, grid)
+    return torch.cat([corner[None], patches])  # (1 + P, D)
+
+
+class FeatureEncoder(nn.Module):
+    """Linear 256 -> 128, sin-cos positions, 2 ViT blocks, mean-pooled: (B, T, N, D) -> (B, T, E)."""
+
+    def __init__(self, config: MWMConfig):
+        super().__init__()
+        self.embed = init_dense(nn.Linear(config.ae_width, config.wm_width))
+        self.register_buffer("pos", _token_positions(config.wm_width, config.grid), persistent=False)
+        self.vit = ViT(config.wm_width, config.wm_depth, config.wm_heads, config.mlp_ratio)
+        self.out_dim = config.wm_width
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        lead = tokens.shape[:-2]
+        x = self.embed(tokens.flatten(0, len(lead) - 1)) + self.pos  # (B*T, N, E)
+        return self.vit(x).mean(1).view(*lead, self.out_dim)
+
+
+class FeatureDecoder(nn.Module):
+    """The RSSM feature as one token plus N mask tokens through 2 ViT blocks, predicting z^{c,0}.
+
+    Loss: squared error summed over the 256 channels, averaged over the N tokens (the authors'
+    ``MSEDist(..., 1, "sum")``).
+    """
+
+    def __init__(self, feature_size: int, config: MWMConfig, tokens: int | None = None):
+        super().__init__()
+        width = config.wm_width
+        self.tokens = 1 + config.grid**2 if tokens is None else tokens
+        self.feature_in = init_dense(nn.Linear(feature_size, width))
+        self.mask_token = nn.Parameter(torch.randn(1, 1, width) * 0.02)
+        positions = _token_positions(width, config.grid)[: self.tokens]
+        # Slot 0 (the feature token) has a zero position.
+        self.register_buffer("pos", torch.cat([torch.zeros(1, width), positions]), persistent=False)
+        self.vit = ViT(width, config.wm_decoder_depth, config.wm_decoder_heads, config.mlp_ratio)
+        self.out = init_dense(nn.Linear(width, config.ae_width))
+
+    def forward(self, feature: torch.Tensor) -> torch.Tensor:
+        """(..., F) -> (..., N, D) predicted tokens."""
+        lead = feature.shape[:-1]
+        x = self.feature_in(feature.reshape(-1, feature.shape[-1]))[:, None]  # (B*T, 1, E)
+        x = torch.cat([x, self.mask_token.expand(x.shape[0], self.tokens, -1)], 1) + self.pos
+        return self.out(self.vit(x)[:, 1:]).view(*lead, self.tokens, -1)
+
+    def loss(self, feature: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """(B, T) squared errors against the detached (B, T, N, D) targets."""
+        return ((self(feature) - target) ** 2).sum(-1).mean(-1)

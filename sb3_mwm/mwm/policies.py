@@ -1,0 +1,59 @@
+"""MWMPolicy: the masked autoencoder on top of the shared world model and actor-critic."""
+
+from __future__ import annotations
+
+import torch
+
+from sb3_mwm.common.optim import ModuleOptimizer
+from sb3_mwm.common.policies import DreamerPolicy
+from sb3_mwm.common.world_model import WorldModel
+from sb3_mwm.mwm.autoencoder import MaskedAutoencoder
+from sb3_mwm.mwm.networks import FeatureDecoder, FeatureEncoder
+
+
+class MWMPolicy(DreamerPolicy):
+    """Masked autoencoder, latent dynamics model over its features, actor, critic, target critic.
+
+    The world model reads the *current* autoencoder's unmasked, detached features ``z^{c,0}``
+    (B, 65, 256) and reconstructs them; the autoencoder learns only from its own loss (eq. 13).
+    See :class:`~sb3_mwm.common.policies.DreamerPolicy` for the parameters.
+    """
+
+    def build_world_model(self) -> WorldModel:
+        config = self.config
+        self.autoencoder = MaskedAutoencoder(config)
+        encoder = FeatureEncoder(config)
+        decoder = FeatureDecoder(config.feature_size, config)
+        return WorldModel(encoder, decoder, encoder.out_dim, self.action_dim, config)
+
+    def build_optimizers(self) -> None:
+        super().build_optimizers()
+        config = self.config
+        self.ae_optimizer = ModuleOptimizer(
+            "ae",
+            [self.autoencoder],
+            config.ae_lr,
+            eps=config.adam_eps,
+            clip=config.grad_clip,
+            weight_decay=config.ae_weight_decay,
+            decay_all=True,
+            warmup=config.ae_warmup,
+        )
+
+    @classmethod
+    def optimizer_names(cls) -> list[str]:
+        return ["ae_optimizer", *super().optimizer_names()]
+
+    def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lead = frames.shape[:2]
+        with torch.no_grad(), self.autocast():
+            tokens = self.autoencoder.features(frames.flatten(0, 1)).float()  # (B*T, N, D), detached
+        tokens = tokens.view(*lead, *tokens.shape[1:])
+        return tokens, tokens
+
+    def autoencoder_update(self, frames: torch.Tensor, reward: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One AE step on (B, C, H, W) uint8 frames and their (B,) rewards (eq. 13)."""
+        with self.autocast():
+            loss, metrics = self.autoencoder.loss(frames, reward)
+        metrics.update(self.ae_optimizer.step(loss))
+        return metrics

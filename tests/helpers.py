@@ -1,0 +1,29 @@
+"""Small builders shared by the tests."""
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from sb3_mwm.common.config import get_config
+
+OBS_SPACE = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+ACTION_SPACE = spaces.Box(-1, 1, (4,), np.float32)
+
+
+def tiny_config(**overrides):
+    return get_config("tiny", **overrides)
+
+
+def random_batch(batch=3, length=5, action_dim=4, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    data = {
+        "observation": torch.randint(
+            0, 256, (batch, length, 3, 64, 64), dtype=torch.uint8, generator=generator
+        ),
+        "action": torch.rand(batch, length, action_dim, generator=generator) * 2 - 1,
+        "reward": torch.rand(batch, length, generator=generator),
+        "is_first": torch.zeros(batch, length),
+        "is_terminal": torch.zeros(batch, length),
+    }
+    data["is_first"][:, 0] = 1
+    return data

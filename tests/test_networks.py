@@ -1,0 +1,305 @@
+"""MWM's modules, losses and optimisers in isolation (tiny preset unless said)."""
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_mwm.common.behavior import Actor, lambda_return
+from sb3_mwm.common.config import PRESETS, MWMConfig, get_config
+from sb3_mwm.common.distributions import TruncatedNormal, categorical_kl, symexp, symlog
+from sb3_mwm.common.layers import count_parameters, sincos_2d
+from sb3_mwm.common.optim import ModuleOptimizer, NonFiniteLossError
+from sb3_mwm.common.rssm import RSSM
+from sb3_mwm.mwm.autoencoder import MaskedAutoencoder
+from sb3_mwm.mwm.networks import FeatureDecoder, FeatureEncoder
+from sb3_mwm.mwm.policies import MWMPolicy
+from tests.helpers import ACTION_SPACE, OBS_SPACE, random_batch, tiny_config
+
+
+def test_presets_differ_exactly_as_the_paper_says():
+    base = get_config("metaworld")
+    assert base == MWMConfig()  # the defaults are the paper's Meta-World values
+    assert (base.batch_size, base.batch_length, base.ae_batch_size) == (50, 50, 1024)
+    assert (base.kl_scale, base.free_bits, base.reward_norm_momentum, base.discount_head) == (
+        1.0,
+        0.01,
+        0.99,
+        False,
+    )
+    dmc, rlbench = get_config("dmc"), get_config("rlbench")
+    assert dmc.batch_size == 16 and dmc.reward_norm_momentum is None and not dmc.prioritize_ends
+    assert (rlbench.kl_scale, rlbench.free_bits, rlbench.discount_head) == (0.1, 0.1, True)
+    assert set(PRESETS) == {"metaworld", "dmc", "rlbench", "tiny"}
+    with pytest.raises(TypeError, match="Unknown MWM option"):
+        get_config("tiny", batch_sise=3)
+    with pytest.raises(ValueError, match="Unknown preset"):
+        get_config("huge")
+
+
+def test_paper_size_parameter_count():
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=get_config("metaworld"))
+    total = count_parameters(policy)
+    without_target = total - count_parameters(policy.actor_critic.target_critic)
+    assert 23e6 <= total <= 27.5e6
+    assert abs(without_target - 24.2e6) < 0.2e6  # the rebuild of the authors' model
+
+
+def test_autoencoder_shapes_and_masking_counts():
+    config = tiny_config()
+    ae = MaskedAutoencoder(config)
+    frames = torch.randint(0, 256, (6, 3, 64, 64), dtype=torch.uint8)
+    tokens, ids_keep = ae.encode(frames, 0.75)
+    assert tokens.shape == (6, 1 + 16, config.ae_width) and ids_keep.shape == (6, 16)
+    # Exactly 16 distinct tokens kept per frame, masks independent across frames.
+    assert all(len(set(row.tolist())) == 16 for row in ids_keep)
+    assert len({tuple(sorted(row.tolist())) for row in ids_keep}) > 1
+    _, mask = ae.random_mask(1000, "cpu", 0.75)
+    assert (mask.sum(1) == 48).all()
+    pixels, reward = ae.decode(tokens, ids_keep)
+    assert pixels.shape == (6, 64, 8 * 8 * 3) and reward.shape == (6,)
+    features = ae.features(frames)
+    assert features.shape == (6, 65, config.ae_width) and not features.requires_grad
+    images = ae.reconstruct(frames)
+    assert images["reconstruction"].shape == (6, 3, 64, 64) and images["mask"].shape == (6, 1, 64, 64)
+    assert images["mask"].mean(dim=(1, 2, 3)).allclose(torch.full((6,), 0.25))
+    assert ae.unpatchify(ae.patchify(frames.float())).equal(frames.float())
+
+
+def test_paper_size_feature_shape():
+    ae = MaskedAutoencoder(get_config("metaworld"))
+    assert ae.features(torch.zeros(2, 3, 64, 64, dtype=torch.uint8)).shape == (2, 65, 256)
+
+
+def test_sincos_positions():
+    patches, corner = sincos_2d(32, 8)
+    assert patches.shape == (64, 32) and corner.shape == (32,)
+    assert not any(torch.allclose(corner, p) for p in patches)  # the corner is a position of its own
+    assert patches.abs().max() <= 1.0
+
+
+def test_world_model_modules_shapes():
+    config = tiny_config()
+    encoder = FeatureEncoder(config)
+    tokens = torch.randn(2, 5, 65, config.ae_width)
+    assert encoder(tokens).shape == (2, 5, config.wm_width)
+    decoder = FeatureDecoder(config.feature_size, config)
+    feature = torch.randn(2, 5, config.feature_size)
+    assert decoder(feature).shape == (2, 5, 65, config.ae_width)
+    assert decoder.loss(feature, tokens).shape == (2, 5)
+    rssm = RSSM(config.wm_width, 4, config.deter, config.hidden, config.stoch, config.classes)
+    embed, action = torch.randn(2, 5, config.wm_width), torch.randn(2, 5, 4)
+    is_first = torch.zeros(2, 5)
+    post, prior = rssm.observe(embed, action, is_first)
+    assert post["deter"].shape == (2, 5, config.deter) and post["stoch"].shape == (
+        2,
+        5,
+        config.stoch * config.classes,
+    )
+    assert post["logits"].shape == (2, 5, config.stoch, config.classes)
+    # Straight-through one-hot samples: exactly one class per variable.
+    assert (
+        post["stoch"]
+        .detach()
+        .view(2, 5, config.stoch, config.classes)
+        .sum(-1)
+        .allclose(torch.ones(2, 5, config.stoch))
+    )
+    start = {k: v[:, -1] for k, v in post.items()}
+    assert rssm.imagine(torch.randn(2, 7, 4), start)["deter"].shape == (2, 7, config.deter)
+    assert rssm.feature(post).shape == (2, 5, config.feature_size)
+
+
+def test_is_first_resets_the_state():
+    config = tiny_config()
+    rssm = RSSM(config.wm_width, 4, config.deter, config.hidden, config.stoch, config.classes)
+    embed, action = torch.randn(1, 1, config.wm_width), torch.randn(1, 1, 4)
+    state = {k: torch.randn_like(v) for k, v in rssm.initial(1, "cpu").items()}
+    torch.manual_seed(0)
+    reset, _ = rssm.observe(embed, action, torch.ones(1, 1), state)
+    torch.manual_seed(0)
+    fresh, _ = rssm.observe(embed, torch.zeros(1, 1, 4), torch.ones(1, 1))
+    assert torch.allclose(reset["deter"], fresh["deter"])
+
+
+def test_lambda_return_hand_computed():
+    reward = torch.tensor([1.0, 2.0, 3.0])
+    value = torch.tensor([10.0, 20.0, 30.0])
+    discount = torch.full((3,), 0.9)
+    bootstrap, lam = torch.tensor(40.0), 0.5
+    # Backwards: V_2 = r_2 + g * v_H (the last step bootstraps from the critic), then
+    # V_t = r_t + g * ((1 - lam) * v_{t+1} + lam * V_{t+1}).
+    v2 = 3.0 + 0.9 * 40.0  # 39.0
+    v1 = 2.0 + 0.9 * (0.5 * 30.0 + 0.5 * v2)  # 33.05
+    v0 = 1.0 + 0.9 * (0.5 * 20.0 + 0.5 * v1)  # 24.8725
+    result = lambda_return(reward, value, discount, bootstrap, lam)
+    assert torch.allclose(result, torch.tensor([v0, v1, v2]))
+    # lambda = 0 is one-step TD, lambda = 1 the discounted Monte-Carlo return with bootstrap.
+    assert torch.allclose(
+        lambda_return(reward, value, discount, bootstrap, 0.0),
+        reward + 0.9 * torch.tensor([20.0, 30.0, 40.0]),
+    )
+    mc0 = 1 + 0.9 * 2 + 0.81 * 3 + 0.729 * 40
+    assert torch.isclose(lambda_return(reward, value, discount, bootstrap, 1.0)[0], torch.tensor(mc0))
+
+
+def test_kl_balancing_splits_gradients_and_free_bits_clip():
+    config = tiny_config()
+    rssm = RSSM(8, 2, 16, 16, config.stoch, config.classes)
+    post_logits = torch.randn(4, 3, config.stoch, config.classes, requires_grad=True)
+    prior_logits = torch.randn(4, 3, config.stoch, config.classes, requires_grad=True)
+    loss, value = rssm.kl_loss({"logits": post_logits}, {"logits": prior_logits}, 0.8, 1.0, 0.0, True)
+    loss.backward()
+    plain_post = post_logits.detach().clone().requires_grad_(True)
+    plain_prior = prior_logits.detach().clone().requires_grad_(True)
+    categorical_kl(plain_post, plain_prior).mean().backward()
+    assert torch.allclose(prior_logits.grad, 0.8 * plain_prior.grad, atol=1e-6)
+    assert torch.allclose(post_logits.grad, 0.2 * plain_post.grad, atol=1e-6)
+    assert torch.isclose(value, categorical_kl(post_logits, prior_logits).mean())
+    # Free bits per element: values below the threshold are clipped individually (no gradient).
+    same = torch.zeros(2, 1, config.stoch, config.classes, requires_grad=True)
+    clipped, _ = rssm.kl_loss({"logits": same}, {"logits": same.detach().clone()}, 0.8, 1.0, 0.5, True)
+    assert clipped.item() == pytest.approx(0.5)
+    kl_values = torch.tensor([0.0, 2.0])
+    logits_q = torch.zeros(2, 1, 1, 2)
+    # Build posteriors whose KL to a uniform prior is ~0 and ~large, then compare the two modes.
+    logits_p = torch.stack([torch.zeros(1, 1, 2), torch.tensor([[[8.0, -8.0]]])])
+    per_element, _ = rssm.kl_loss({"logits": logits_p}, {"logits": logits_q}, 0.8, 1.0, 0.3, True)
+    on_mean, _ = rssm.kl_loss({"logits": logits_p}, {"logits": logits_q}, 0.8, 1.0, 0.3, False)
+    kl = categorical_kl(logits_p, logits_q).squeeze(1)
+    assert kl_values.shape == kl.shape
+    assert per_element.item() == pytest.approx(((kl.clamp(min=0.3)).mean()).item(), rel=1e-5)
+    assert on_mean.item() == pytest.approx(max(kl.mean().item(), 0.3), rel=1e-5)
+
+
+def test_symlog_symexp_invert():
+    x = torch.tensor([-1e4, -3.0, -0.5, 0.0, 0.5, 3.0, 1e4], dtype=torch.float64)
+    assert torch.allclose(symexp(symlog(x)), x)
+    assert torch.allclose(symlog(x), torch.sign(x) * torch.log1p(x.abs()))
+
+
+def test_actor_samples_in_bounds_with_finite_entropy():
+    config = tiny_config()
+    actor = Actor(config.feature_size, 4, config)
+    policy = actor(torch.randn(512, config.feature_size) * 10)
+    samples = policy.rsample()
+    assert samples.min() >= -1 and samples.max() <= 1
+    assert torch.isfinite(policy.entropy()).all() and torch.isfinite(policy.log_prob(samples)).all()
+    assert ((policy.scale >= 0.1 - 1e-6) & (policy.scale <= 1.0 + 1e-6)).all()
+    # The truncated normal's entropy matches a numerical integral of its density.
+    dist = TruncatedNormal(torch.tensor([[0.3]]), torch.tensor([[0.5]]))
+    grid = torch.linspace(-1, 1, 20001)[:, None, None]
+    log_p = dist.log_prob(grid.expand(-1, 1, 1))
+    numerical = -(log_p.exp() * log_p).sum() * (2 / 20000)
+    assert dist.entropy().item() == pytest.approx(numerical.item(), abs=1e-3)
+    assert (log_p.exp().sum() * (2 / 20000)).item() == pytest.approx(1.0, abs=1e-3)
+
+
+def _grads(module):
+    return [p.grad for p in module.parameters() if p.grad is not None and p.grad.abs().sum() > 0]
+
+
+def test_gradient_isolation_between_the_four_optimisers():
+    torch.manual_seed(0)
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config())
+    ac = policy.actor_critic
+    batch = random_batch()
+    # The AE loss touches only the AE.
+    loss, _ = policy.autoencoder.loss(batch["observation"].flatten(0, 1), batch["reward"].flatten())
+    loss.backward()
+    assert _grads(policy.autoencoder)
+    assert not _grads(policy.world_model) and not _grads(ac)
+    policy.zero_grad(set_to_none=True)
+    # The world-model loss reads detached AE features: the AE and the actor-critic stay untouched.
+    inputs, target = policy.model_inputs(batch["observation"])
+    loss, post, _ = policy.world_model.loss(
+        inputs, target, batch["action"], batch["reward"], batch["is_first"], batch["is_terminal"]
+    )
+    loss.backward()
+    assert _grads(policy.world_model) and not _grads(policy.autoencoder) and not _grads(ac)
+    policy.zero_grad(set_to_none=True)
+    # The actor loss updates only the actor; the critic loss only the critic.
+    start = {k: v.detach().flatten(0, 1) for k, v in post.items()}
+    actor_loss, critic_loss, _ = ac.losses(policy.world_model, start)
+    actor_loss.backward(retain_graph=True)
+    assert _grads(ac.actor) and not _grads(ac.critic) and not _grads(policy.world_model)
+    assert not _grads(policy.autoencoder) and not _grads(ac.target_critic)
+    policy.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    assert _grads(ac.critic) and not _grads(ac.actor) and not _grads(policy.world_model)
+    # A full actor step leaves the world model and the critic parameters unchanged.
+    before_wm = [p.clone() for p in policy.world_model.parameters()]
+    before_critic = [p.clone() for p in ac.critic.parameters()]
+    before_actor = [p.clone() for p in ac.actor.parameters()]
+    actor_loss, _, _ = ac.losses(policy.world_model, start)
+    policy.actor_optimizer.step(actor_loss)
+    assert all(torch.equal(a, b) for a, b in zip(before_wm, policy.world_model.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(before_critic, ac.critic.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(before_actor, ac.actor.parameters()))
+
+
+def test_target_critic_hard_copied_every_n_updates():
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(target_update_every=3))
+    ac = policy.actor_critic
+    post, _ = policy.world_model_update(random_batch())
+    copies = []
+    for _ in range(7):
+        before = [p.clone() for p in ac.target_critic.parameters()]
+        policy.behavior_update(post)
+        changed = not all(torch.equal(a, b) for a, b in zip(before, ac.target_critic.parameters()))
+        equal_now = all(
+            torch.equal(a, b) for a, b in zip(ac.critic.parameters(), ac.target_critic.parameters())
+        )
+        copies.append((changed, equal_now))
+    # As in DreamerV2, the copy follows the update on calls 0, 3 and 6 (counted from zero), and only then.
+    assert [c for c, _ in copies] == [True, False, False, True, False, False, True]
+    assert [e for _, e in copies] == [True, False, False, True, False, False, True]
+
+
+def test_optimiser_warmup_weight_decay_and_nan_error():
+    layer = torch.nn.Linear(3, 3)
+    optimizer = ModuleOptimizer("ae", [layer], lr=1e-3, warmup=4, weight_decay=0.5, decay_all=True)
+    assert [optimizer.current_lr() for _ in range(1)] == [pytest.approx(2.5e-4)]
+    for _ in range(5):
+        metrics = optimizer.step(layer(torch.ones(1, 3)).sum())
+    assert optimizer.current_lr() == pytest.approx(1e-3) and metrics["ae_lr"].item() == pytest.approx(1e-3)
+    assert optimizer.state_dict()["updates"] == 5
+    # Decoupled decay halves the weights each step (on top of Adam's tiny step).
+    big = torch.nn.Linear(2, 2)
+    with torch.no_grad():
+        big.weight.fill_(100.0)
+    ModuleOptimizer("m", [big], lr=1e-9, weight_decay=0.5).step(
+        big(torch.zeros(1, 2)).sum() + 0 * big.weight.sum()
+    )
+    assert big.weight.detach().allclose(torch.full((2, 2), 50.0))
+    with pytest.raises(NonFiniteLossError, match="critic loss is nan at critic update 1"):
+        ModuleOptimizer("critic", [layer], lr=1e-3).step(layer(torch.full((1, 3), float("nan"))).sum())
+
+
+def test_autoencoder_learns_a_fixed_batch():
+    torch.manual_seed(0)
+    config = tiny_config(ae_warmup=10)
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=config)
+    # Structured frames (coloured squares on black) with a reward equal to the square's size.
+    frames = torch.zeros(16, 3, 64, 64, dtype=torch.uint8)
+    rewards = torch.zeros(16)
+    for i in range(16):
+        size = 8 + 2 * i
+        frames[i, i % 3, 10 : 10 + size, 12 : 12 + size] = 255
+        rewards[i] = size / 10
+    first = policy.autoencoder_update(frames, rewards)["ae_loss"].item()
+    for _ in range(300):
+        last = policy.autoencoder_update(frames, rewards)["ae_loss"].item()
+    assert last < 0.5 * first
+
+
+def test_world_model_reward_head_fits_a_short_sequence():
+    torch.manual_seed(0)
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config())
+    batch = random_batch(batch=2, length=8)
+    batch["reward"] = torch.linspace(-2, 2, 8).repeat(2, 1)
+    losses = []
+    for _ in range(150):
+        _, metrics = policy.world_model_update(batch)
+        losses.append(metrics["reward_loss"].item())
+    assert losses[-1] < 0.1 * losses[0] and losses[-1] < 0.05
+    np.testing.assert_array_less(0, np.array(losses))
