@@ -17,9 +17,7 @@ def tiny_config(**overrides):
 def random_batch(batch=3, length=5, action_dim=4, seed=0):
     generator = torch.Generator().manual_seed(seed)
     data = {
-        "observation": torch.randint(
-            0, 256, (batch, length, 3, 64, 64), dtype=torch.uint8, generator=generator
-        ),
+        "observation": torch.randint(0, 256, (batch, length, 3, 64, 64), dtype=torch.uint8, generator=generator),
         "action": torch.rand(batch, length, action_dim, generator=generator) * 2 - 1,
         "reward": torch.rand(batch, length, generator=generator),
         "is_first": torch.zeros(batch, length),

@@ -98,11 +98,7 @@ def test_world_model_modules_shapes():
     assert post["logits"].shape == (2, 5, config.stoch, config.classes)
     # Straight-through one-hot samples: exactly one class per variable.
     assert (
-        post["stoch"]
-        .detach()
-        .view(2, 5, config.stoch, config.classes)
-        .sum(-1)
-        .allclose(torch.ones(2, 5, config.stoch))
+        post["stoch"].detach().view(2, 5, config.stoch, config.classes).sum(-1).allclose(torch.ones(2, 5, config.stoch))
     )
     start = {k: v[:, -1] for k, v in post.items()}
     assert rssm.imagine(torch.randn(2, 7, 4), start)["deter"].shape == (2, 7, config.deter)
@@ -246,9 +242,7 @@ def test_target_critic_hard_copied_every_n_updates():
         before = [p.clone() for p in ac.target_critic.parameters()]
         policy.behavior_update(post)
         changed = not all(torch.equal(a, b) for a, b in zip(before, ac.target_critic.parameters()))
-        equal_now = all(
-            torch.equal(a, b) for a, b in zip(ac.critic.parameters(), ac.target_critic.parameters())
-        )
+        equal_now = all(torch.equal(a, b) for a, b in zip(ac.critic.parameters(), ac.target_critic.parameters()))
         copies.append((changed, equal_now))
     # As in DreamerV2, the copy follows the update on calls 0, 3 and 6 (counted from zero), and only then.
     assert [c for c, _ in copies] == [True, False, False, True, False, False, True]
@@ -267,9 +261,7 @@ def test_optimiser_warmup_weight_decay_and_nan_error():
     big = torch.nn.Linear(2, 2)
     with torch.no_grad():
         big.weight.fill_(100.0)
-    ModuleOptimizer("m", [big], lr=1e-9, weight_decay=0.5).step(
-        big(torch.zeros(1, 2)).sum() + 0 * big.weight.sum()
-    )
+    ModuleOptimizer("m", [big], lr=1e-9, weight_decay=0.5).step(big(torch.zeros(1, 2)).sum() + 0 * big.weight.sum())
     assert big.weight.detach().allclose(torch.full((2, 2), 50.0))
     with pytest.raises(NonFiniteLossError, match="critic loss is nan at critic update 1"):
         ModuleOptimizer("critic", [layer], lr=1e-3).step(layer(torch.full((1, 3), float("nan"))).sum())

@@ -146,13 +146,9 @@ class ActorCritic(nn.Module):
             else:
                 discount = config.gamma * discount
                 if is_terminal is not None:  # the start state's true continuation
-                    discount = torch.cat(
-                        [config.gamma * (1.0 - is_terminal.to(discount.dtype))[None], discount[1:]]
-                    )
+                    discount = torch.cat([config.gamma * (1.0 - is_terminal.to(discount.dtype))[None], discount[1:]])
             value = self.target_critic(feature)  # (H+1, N)
-            target = lambda_return(
-                reward[:-1], value[:-1], discount[:-1], value[-1], config.lambda_
-            )  # (H, N)
+            target = lambda_return(reward[:-1], value[:-1], discount[:-1], value[-1], config.lambda_)  # (H, N)
             weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]], 0), 0).detach()
             objective = target[1:] + config.actor_entropy * seq["entropy"][:-1]  # states 0..H-2
             actor_loss = -(weight[:-2] * objective).mean()

@@ -157,6 +157,7 @@ PRESETS: dict[str, dict] = {
         "batch_size": 8,
         "batch_length": 16,
         "horizon": 10,
+        "model_lr": 1e-3,
         "actor_lr": 3e-4,
         "critic_lr": 3e-4,
         "target_update_every": 20,

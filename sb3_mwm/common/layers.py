@@ -70,9 +70,7 @@ class ViTBlock(nn.Module):
         self.attn = Attention(dim, heads)
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
         hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(
-            init_dense(nn.Linear(dim, hidden)), nn.GELU(), init_dense(nn.Linear(hidden, dim))
-        )
+        self.mlp = nn.Sequential(init_dense(nn.Linear(dim, hidden)), nn.GELU(), init_dense(nn.Linear(hidden, dim)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.norm1(x))
@@ -110,9 +108,7 @@ def sincos_2d(dim: int, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
         raise ValueError(f"sin-cos positions need a width divisible by 4, got {dim}")
     size = grid + 1
     ys, xs = np.meshgrid(np.arange(size, dtype=np.float64), np.arange(size, dtype=np.float64), indexing="ij")
-    table = np.concatenate([_sincos_1d(dim // 2, xs), _sincos_1d(dim // 2, ys)], axis=1).reshape(
-        size, size, dim
-    )
+    table = np.concatenate([_sincos_1d(dim // 2, xs), _sincos_1d(dim // 2, ys)], axis=1).reshape(size, size, dim)
     patches = torch.tensor(table[:grid, :grid].reshape(grid * grid, dim), dtype=torch.float32)
     corner = torch.tensor(table[grid, grid], dtype=torch.float32)
     return patches, corner

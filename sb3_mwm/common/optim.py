@@ -92,7 +92,7 @@ class ModuleOptimizer:
         """Adam's state and the update counter (which drives the warm-up)."""
         return {"adam": self.optimizer.state_dict(), "updates": self.updates}
 
-    def load_state_dict(self, state: dict) -> None:
-        """Restore what :meth:`state_dict` returned."""
+    def load_state_dict(self, state: dict, strict: bool = True) -> None:
+        """Restore what :meth:`state_dict` returned (``strict`` is accepted for SB3's ``set_parameters``)."""
         self.optimizer.load_state_dict(state["adam"])
         self.updates = int(state["updates"])

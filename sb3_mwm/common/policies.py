@@ -116,9 +116,7 @@ class DreamerPolicy(BasePolicy):
         metrics.update(self.model_optimizer.step(loss))
         return {key: value.detach() for key, value in post.items()}, metrics
 
-    def behavior_update(
-        self, post: State, is_terminal: torch.Tensor | None = None
-    ) -> dict[str, torch.Tensor]:
+    def behavior_update(self, post: State, is_terminal: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """One actor and one critic step from every posterior state of the world-model batch."""
         start = flatten_state(post)  # (B*T, ...) start states, already detached
         terminal = is_terminal.flatten() if is_terminal is not None else None
@@ -148,12 +146,14 @@ class DreamerPolicy(BasePolicy):
         first = torch.as_tensor(np.asarray(is_first, np.float32), device=self.device)
         embed = self.embed_frames(frames[:, None])[:, 0]  # (n, E)
         rssm = self.world_model.rssm
-        # The posterior is sampled while acting, as the authors' code does (eval_state_mean False).
+        # Exploration samples the posterior, as the authors' code does. deterministic=True takes its mode
+        # (the authors sample it at evaluation too), so that deterministic actions are exactly reproducible.
         post, _ = rssm.obs_step(
             {"deter": deter, "stoch": stoch, "logits": stoch.view(-1, rssm.stoch, rssm.classes)},
             prev_action,
             embed,
             first,
+            sample=not deterministic,
         )
         policy = self.actor_critic.actor(rssm.feature(post))
         action = policy.mode() if deterministic else policy.rsample()
@@ -197,9 +197,7 @@ class DreamerPolicy(BasePolicy):
     def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         """Stateless prediction (a fresh RSSM state): prefer :meth:`predict`, which carries the state."""
         frames = observation[self.image_key] if isinstance(observation, dict) else observation
-        actions, _ = self.act(
-            frames, self.initial_state(frames.shape[0]), np.ones(frames.shape[0]), deterministic
-        )
+        actions, _ = self.act(frames, self.initial_state(frames.shape[0]), np.ones(frames.shape[0]), deterministic)
         return torch.as_tensor(actions, device=self.device)
 
     def forward(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:

@@ -104,13 +104,9 @@ class RSSM(nn.Module):
     ) -> tuple[State, State]:
         """Posterior step: returns (posterior, prior), each a (B, ...) state."""
         keep = (1.0 - is_first.to(action.dtype)).unsqueeze(-1)  # (B, 1): zero the state at episode starts
-        state = {
-            key: value * (keep if value.ndim == 2 else keep.unsqueeze(-1)) for key, value in state.items()
-        }
+        state = {key: value * (keep if value.ndim == 2 else keep.unsqueeze(-1)) for key, value in state.items()}
         prior = self.img_step(state, action * keep, sample)
-        logits, stoch = self._stochastic(
-            self.post_logits(self.obs_out(torch.cat([prior["deter"], embed], -1))), sample
-        )
+        logits, stoch = self._stochastic(self.post_logits(self.obs_out(torch.cat([prior["deter"], embed], -1))), sample)
         return {"deter": prior["deter"], "stoch": stoch, "logits": logits}, prior
 
     def observe(

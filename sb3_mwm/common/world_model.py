@@ -36,9 +36,7 @@ class WorldModel(nn.Module):
     :param config: sizes and loss settings.
     """
 
-    def __init__(
-        self, encoder: nn.Module, decoder: nn.Module, embed_dim: int, action_dim: int, config: MWMConfig
-    ):
+    def __init__(self, encoder: nn.Module, decoder: nn.Module, embed_dim: int, action_dim: int, config: MWMConfig):
         super().__init__()
         self.config = config
         self.encoder = encoder
@@ -54,9 +52,7 @@ class WorldModel(nn.Module):
         )
         feature = self.rssm.feature_size
         self.reward_head = MLP(feature, 1, config.units, config.mlp_layers)
-        self.discount_head = (
-            MLP(feature, 1, config.units, config.mlp_layers) if config.discount_head else None
-        )
+        self.discount_head = MLP(feature, 1, config.units, config.mlp_layers) if config.discount_head else None
 
     def reward(self, feature: torch.Tensor) -> torch.Tensor:
         """Predicted reward (the symlog head's mode, symexp of its output): (...) from (..., F)."""
@@ -101,9 +97,7 @@ class WorldModel(nn.Module):
         }
         if self.discount_head is not None:
             continues = 1.0 - is_terminal.to(feature.dtype)
-            discount_loss = F.binary_cross_entropy_with_logits(
-                self.discount_head(feature).squeeze(-1), continues
-            )
+            discount_loss = F.binary_cross_entropy_with_logits(self.discount_head(feature).squeeze(-1), continues)
             loss = loss + discount_loss
             metrics["discount_loss"] = discount_loss.detach()
             metrics["model_loss"] = loss.detach()

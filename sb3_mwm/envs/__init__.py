@@ -62,6 +62,4 @@ def _register(env_id: str, entry_point: str, kwargs: dict) -> None:
     # The wrappers end episodes themselves (truncated=True): no extra TimeLimit or order enforcing,
     # and no passive env checker (it warns about things our envs do on purpose, e.g. info keys).
     if env_id not in gym.registry:
-        gym.register(
-            env_id, entry_point=entry_point, kwargs=kwargs, disable_env_checker=True, order_enforce=False
-        )
+        gym.register(env_id, entry_point=entry_point, kwargs=kwargs, disable_env_checker=True, order_enforce=False)

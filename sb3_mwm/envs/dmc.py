@@ -90,9 +90,10 @@ class DMCEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, spec.shape, dtype=np.float32)
         self._frame: np.ndarray | None = None
         self._done = True
-        close_at_exit(self)
 
     def _render_frame(self, size: tuple[int, int]) -> np.ndarray:
+        if self._env.physics._contexts is None:
+            close_at_exit(self)  # the GL context is made by this render: our exit hook must run before its teardown
         return self._env.physics.render(height=size[0], width=size[1], camera_id=self.camera)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

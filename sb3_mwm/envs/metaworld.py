@@ -37,9 +37,7 @@ _BUDGET_GROUPS = {
     2_000_000: "assembly hand-insert pick-out-of-hole pick-place push push-back",
     3_000_000: "shelf-place disassemble stick-pull stick-push pick-place-wall",
 }
-METAWORLD_BUDGETS: dict[str, int] = {
-    task: budget for budget, names in _BUDGET_GROUPS.items() for task in names.split()
-}
+METAWORLD_BUDGETS: dict[str, int] = {task: budget for budget, names in _BUDGET_GROUPS.items() for task in names.split()}
 METAWORLD_TASKS: tuple[str, ...] = tuple(sorted(METAWORLD_BUDGETS))
 _warned_v3 = False
 
@@ -144,13 +142,13 @@ class MetaWorldEnv(gym.Env):
         self._step = 0
         self._episode_success = False
         self._frame: np.ndarray | None = None
-        close_at_exit(self)
 
     def _render_frame(self, size: tuple[int, int]) -> np.ndarray:
         renderer = self._renderers.get(size)
         if renderer is None:
             renderer = self._mujoco.Renderer(self._env.model, height=size[0], width=size[1])
             self._renderers[size] = renderer
+            close_at_exit(self)  # after the GL context exists, so our exit hook runs before its teardown
         renderer.update_scene(self._env.data, camera=CAMERA_NAME)
         # mujoco.Renderer returns the camera's true image, in which v3's corner cameras look upside
         # down. The authors' mujoco-py returned OpenGL's bottom-up buffer unflipped, so their frames

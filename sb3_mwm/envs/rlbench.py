@@ -26,9 +26,7 @@ def push_button_shaped_reward(gripper_position, button_position, press_amount) -
     Reach Target's shaped reward is the negative gripper-to-target distance; Push Button adds how far
     the button is pressed: ``-||gripper - button||_2 + press_amount``.
     """
-    distance = np.linalg.norm(
-        np.asarray(gripper_position, np.float64) - np.asarray(button_position, np.float64)
-    )
+    distance = np.linalg.norm(np.asarray(gripper_position, np.float64) - np.asarray(button_position, np.float64))
     return float(-distance + float(press_amount))
 
 
@@ -115,9 +113,7 @@ class RLBenchEnv(gym.Env):
         # PushButton keeps the button's joint and its pressed-down range; the press magnitude is how
         # far the joint has moved towards the press.
         press = abs(float(task.target_button_joint.get_joint_position()))
-        return push_button_shaped_reward(
-            observation.gripper_pose[:3], task.target_button.get_position(), press
-        )
+        return push_button_shaped_reward(observation.gripper_pose[:3], task.target_button.get_position(), press)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -67,13 +67,7 @@ class MaskedAutoencoder(nn.Module):
     def patchify(self, images: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, P, patch*patch*C), row-major patches with channels last."""
         p, g = self.config.patch_size, self.config.grid
-        return (
-            images.unflatten(2, (g, p))
-            .unflatten(4, (g, p))
-            .permute(0, 2, 4, 3, 5, 1)
-            .flatten(3)
-            .flatten(1, 2)
-        )
+        return images.unflatten(2, (g, p)).unflatten(4, (g, p)).permute(0, 2, 4, 3, 5, 1).flatten(3).flatten(1, 2)
 
     def unpatchify(self, patches: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`patchify`: (B, P, patch*patch*C) -> (B, C, H, W)."""
@@ -90,9 +84,7 @@ class MaskedAutoencoder(nn.Module):
         mask.scatter_(1, ids_keep, 0.0)
         return ids_keep, mask
 
-    def encode(
-        self, frames: torch.Tensor, mask_ratio: float = 0.0
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def encode(self, frames: torch.Tensor, mask_ratio: float = 0.0) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(B, C, H, W) frames -> ((B, 1 + kept, D) tokens with CLS first, kept-token indices or None)."""
         x = self.stem(self.normalize(frames)).flatten(2).transpose(1, 2) + self.pos  # (B, P, D)
         ids_keep = None
@@ -102,9 +94,7 @@ class MaskedAutoencoder(nn.Module):
         x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], 1)
         return self.encoder(x), ids_keep
 
-    def decode(
-        self, tokens: torch.Tensor, ids_keep: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def decode(self, tokens: torch.Tensor, ids_keep: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Encoder tokens -> ((B, P, patch*patch*C) pixel predictions, (B,) symlog reward or None)."""
         x = self.decoder_embed(tokens)  # (B, 1 + kept, D')
         batch, dim = x.shape[0], x.shape[-1]
@@ -122,9 +112,7 @@ class MaskedAutoencoder(nn.Module):
         reward = self.reward_head(x[:, -1]).squeeze(-1) if self.reward_head is not None else None
         return pixels, reward
 
-    def loss(
-        self, frames: torch.Tensor, reward: torch.Tensor
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def loss(self, frames: torch.Tensor, reward: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Paper eq. 13: MSE on normalised pixels over all patches + symlog reward MSE."""
         tokens, ids_keep = self.encode(frames, self.config.mask_ratio)
         pixels, reward_pred = self.decode(tokens, ids_keep)

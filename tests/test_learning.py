@@ -1,0 +1,42 @@
+"""The tiny preset learns the pixel point-mass task, for two seeds, within CI time."""
+
+import multiprocessing as mp
+import os
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS = 3000  # policy steps: 500 random, then 1 250 training iterations (train_freq 2)
+
+
+def _train_and_evaluate(seed: int) -> tuple[float, float]:
+    sys.path.insert(0, ROOT)
+    import torch
+
+    torch.set_num_threads(1)  # the two seeds run side by side on two cores
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_mwm import MWM
+    from tests.pointmass import PixelPointMass
+
+    model = MWM(PixelPointMass(), preset="tiny", seed=seed)
+    model.learn(STEPS)
+    learned, _ = evaluate_policy(model, PixelPointMass(), n_eval_episodes=10, deterministic=True, warn=False)
+    env, rng, returns = PixelPointMass(), np.random.default_rng(seed), []
+    for episode in range(10):
+        env.reset(seed=1000 + episode)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2))
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    return float(learned), float(np.mean(returns))
+
+
+def test_tiny_preset_learns_the_pixel_point_mass_for_two_seeds():
+    with mp.get_context("spawn").Pool(2) as pool:
+        results = pool.map(_train_and_evaluate, [0, 1])
+    for seed, (learned, random) in enumerate(results):
+        # Returns are minus the distance to the goal summed over 50 steps: random ~ -35, perfect ~ -5.
+        assert learned > 0.6 * random, f"seed {seed}: learned {learned:.1f} vs random {random:.1f}"

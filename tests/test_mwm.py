@@ -1,0 +1,315 @@
+"""MWM through the Stable-Baselines3 API: construction, learning loop, callbacks, logging, saving."""
+
+import json
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+
+import sb3_mwm  # noqa: F401
+from sb3_mwm import MWM, MWMPolicy
+from sb3_mwm.common.optim import NonFiniteLossError
+from tests.pointmass import PixelPointMass
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Small enough that a learn() call with a few training iterations takes seconds.
+FAST = dict(preset="tiny", learning_starts=60, ae_init_updates=3, batch_length=8, batch_size=4, ae_batch_size=16)
+
+
+def fast_model(env=None, **kwargs):
+    return MWM(env if env is not None else PixelPointMass(episode_length=20), **{**FAST, "seed": 0, **kwargs})
+
+
+def test_construction_forms_and_presets():
+    model = MWM("MetaWorldReach-v2", preset="tiny")
+    assert isinstance(model.policy, MWMPolicy) and model.config.preset == "tiny"
+    assert model.observation_space.shape == (3, 64, 64)  # SB3 transposes images to channel-first
+    assert MWM("MWMPolicy", PixelPointMass(), preset="tiny").policy_class is MWMPolicy
+    assert MWM(MWMPolicy, env=PixelPointMass(), preset="tiny").policy_class is MWMPolicy
+    # The suite preset follows the env id; SB3's arguments default to it and override it.
+    dmc = MWM(gym.make("DMCCartpoleSwingup-v0"), _init_setup_model=False)
+    assert dmc.config.preset == "dmc" and dmc.batch_size == 16 and not dmc.config.prioritize_ends
+    push = MWM("MetaWorldPush-v2", _init_setup_model=False)
+    assert (push.config.preset, push.batch_size, push.learning_starts, push.train_freq) == (
+        "metaworld",
+        50,
+        5000,
+        5,
+    )
+    assert MWM("MetaWorldPush-v2", batch_size=7, _init_setup_model=False).config.batch_size == 7
+    with pytest.raises(TypeError, match="Unknown MWM option"):
+        MWM("MetaWorldReach-v2", preset="tiny", mask_ration=0.5)
+
+
+def test_paper_size_model_builds_for_push():
+    model = MWM("MetaWorldPush-v2")
+    total = sum(p.numel() for p in model.policy.parameters())
+    assert 23e6 <= total <= 27.5e6 and model.replay_buffer is None  # replay allocated on first learn
+
+
+class _Stop(BaseCallback):
+    def __init__(self, at):
+        super().__init__()
+        self.at = at
+
+    def _on_step(self):
+        return self.num_timesteps < self.at
+
+
+def test_learn_with_two_envs_callbacks_logger_and_tensorboard(tmp_path):
+    env = make_vec_env(lambda: PixelPointMass(episode_length=20), n_envs=2, seed=0)
+    model = fast_model(env, tensorboard_log=str(tmp_path / "tb"))
+    model.set_logger(configure(str(tmp_path / "log"), ["csv", "tensorboard"]))
+    checkpoint = CheckpointCallback(save_freq=50, save_path=str(tmp_path / "ckpt"), name_prefix="mwm")
+    evaluation = EvalCallback(
+        PixelPointMass(episode_length=20), eval_freq=60, n_eval_episodes=2, log_path=str(tmp_path / "eval"), verbose=0
+    )
+    model.learn(160, callback=[checkpoint, evaluation], log_interval=1)
+    assert model.num_timesteps == 160 and model.ae_initialized
+    assert model.n_ae_updates == 3 + model.n_model_updates and model.n_model_updates > 0
+    assert list((tmp_path / "ckpt").glob("mwm_*_steps.zip"))
+    assert evaluation.evaluations_results and len(evaluation.evaluations_successes[0]) == 2
+    header = (tmp_path / "log" / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in [
+        "train/ae_loss",
+        "train/model_loss",
+        "train/kl",
+        "train/actor_loss",
+        "train/critic_loss",
+        "train/actor_entropy",
+        "train/imagined_return",
+        "train/time_ae_ms",
+        "train/time_model_ms",
+        "train/time_behavior_ms",
+        "train/model_grad_norm",
+        "time/fps",
+        "rollout/success_rate",
+    ]:
+        assert key in header, key
+    assert list((tmp_path / "log").glob("events.out.tfevents.*"))
+    # Every stored window is still a valid sequence of one env.
+    batch = model.replay_buffer.sample(8, 8)
+    assert batch.observation.dtype == np.uint8 and batch.is_first[:, 0].all()
+
+
+def test_callback_returning_false_stops_training():
+    model = fast_model()
+    model.learn(500, callback=_Stop(at=30))
+    assert model.num_timesteps == 30 and model.n_model_updates == 0
+    assert model.replay_buffer.count[0] == 30 + 2  # every step, the last one included, and two reset frames
+
+
+def test_metaworld_reach_learns_briefly_and_logs_success(tmp_path):
+    env = gym.make("MetaWorldReach-v2", fast_render=True)
+    model = MWM(env, **{**FAST, "learning_starts": 250}, seed=0)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(260, log_interval=1)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0]
+    assert "rollout/success_rate" in header and model.n_model_updates > 0
+    env.close()
+
+
+def test_predict_carries_the_rssm_state_and_evaluate_policy_works():
+    model = fast_model()
+    model.learn(80)
+    env = PixelPointMass(episode_length=20)
+    obs, _ = env.reset(seed=0)
+    action, state = model.predict(obs, deterministic=True)
+    assert action.shape == (2,) and np.all(np.abs(action) <= 1)
+    deter, stoch, prev_action = state
+    assert deter.shape == (1, model.config.deter) and prev_action.shape == (1, 2)
+    again, state2 = model.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
+    assert not np.allclose(state2[0], deter)  # the state moved on
+    fresh, _ = model.predict(obs, state=state, episode_start=np.array([True]), deterministic=True)
+    np.testing.assert_allclose(fresh, action, atol=1e-6)  # episode_start resets to the initial state
+    batch_obs = np.stack([obs, obs, obs])
+    actions, states = model.predict(batch_obs, deterministic=True)
+    assert actions.shape == (3, 2) and states[0].shape[0] == 3
+    mean_return, _ = evaluate_policy(model, PixelPointMass(episode_length=20), n_eval_episodes=2, warn=False)
+    assert np.isfinite(mean_return)
+
+
+def test_actions_rescaled_to_the_env_bounds():
+    class Wide(PixelPointMass):
+        def __init__(self):
+            super().__init__(episode_length=20)
+            self.action_space = spaces.Box(-3, 5, (2,), np.float32)
+
+        def step(self, action):
+            assert np.all(action >= -3) and np.all(action <= 5)
+            return super().step((np.asarray(action) - 1) / 4)
+
+    model = fast_model(Wide())
+    model.learn(80)
+    assert model.replay_buffer.data["action"][: model.replay_buffer.count[0]].min() >= -1
+    action, _ = model.predict(Wide().reset(seed=0)[0])
+    assert np.all(action >= -3) and np.all(action <= 5)
+
+
+_LOAD_AND_ACT = """
+import json, sys, numpy as np, torch
+sys.path.insert(0, {root!r})
+from sb3_mwm import MWM
+from tests.pointmass import PixelPointMass
+model = MWM.load({path!r}, env=PixelPointMass(episode_length=20))
+env = PixelPointMass(episode_length=20)
+obs, _ = env.reset(seed=3)
+state, actions = None, []
+torch.manual_seed(0)
+for t in range(5):
+    action, state = model.predict(obs, state=state, episode_start=np.array([t == 0]), deterministic=True)
+    actions.append(action.tolist())
+    obs, *_ = env.step(action)
+print(json.dumps(actions))
+"""
+
+
+def _actions(model):
+    env = PixelPointMass(episode_length=20)
+    obs, _ = env.reset(seed=3)
+    state, actions = None, []
+    for t in range(5):
+        action, state = model.predict(obs, state=state, episode_start=np.array([t == 0]), deterministic=True)
+        actions.append(action.tolist())
+        obs, *_ = env.step(action)
+    return actions
+
+
+def test_save_load_in_a_new_process_gives_identical_actions_and_optimisers(tmp_path):
+    model = fast_model()
+    model.learn(100)
+    path = str(tmp_path / "model.zip")
+    model.save(path)
+    code = _LOAD_AND_ACT.format(root=ROOT, path=path)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == _actions(model)
+    loaded = MWM.load(path, env=PixelPointMass(episode_length=20))
+    for name in model.policy.optimizer_names():
+        mine, theirs = getattr(model.policy, name).state_dict(), getattr(loaded.policy, name).state_dict()
+        assert mine["updates"] == theirs["updates"] > 0
+        for a, b in zip(mine["adam"]["state"].values(), theirs["adam"]["state"].values()):
+            assert torch.equal(a["exp_avg"], b["exp_avg"]) and torch.equal(a["exp_avg_sq"], b["exp_avg_sq"])
+    assert torch.equal(
+        model.policy.actor_critic.reward_normalizer.magnitude, loaded.policy.actor_critic.reward_normalizer.magnitude
+    )
+    assert loaded.ae_initialized and loaded.n_model_updates == model.n_model_updates
+    assert int(loaded.policy.actor_critic.critic_updates) == int(model.policy.actor_critic.critic_updates)
+
+
+def test_resume_continues_the_schedule(tmp_path):
+    model = fast_model()
+    model.learn(100)
+    model.save(tmp_path / "model")
+    model.save_replay_buffer(tmp_path / "replay")
+    rows_before = int(model.replay_buffer.count[0])
+    ae_before, model_before = model.n_ae_updates, model.n_model_updates
+
+    loaded = MWM.load(tmp_path / "model", env=PixelPointMass(episode_length=20))
+    loaded.load_replay_buffer(tmp_path / "replay")
+    sampled_randomly = []
+    original = loaded.action_space.sample
+    loaded.action_space.sample = lambda: sampled_randomly.append(1) or original()
+    loaded.learn(40, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 140
+    assert not sampled_randomly  # no second exploration phase
+    new_iterations = loaded.n_model_updates - model_before
+    assert new_iterations > 0 and loaded.n_ae_updates - ae_before == new_iterations  # no second AE init
+    buffer = loaded.replay_buffer
+    assert buffer.count[0] == rows_before + 2 + 40  # the env was reset: 40 steps in two new 20-step episodes
+    assert buffer.data["is_first"][rows_before, 0]  # ... flagged, so no window crosses silently
+
+
+def test_ctrl_c_leaves_a_model_that_can_be_saved(tmp_path):
+    class Interrupt(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps == 70:
+                raise KeyboardInterrupt
+            return True
+
+    model = fast_model()
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(200, callback=Interrupt())
+    model.save(tmp_path / "interrupted")
+    model.save_replay_buffer(tmp_path / "replay")
+    loaded = MWM.load(tmp_path / "interrupted", env=PixelPointMass(episode_length=20))
+    assert loaded.num_timesteps == 70
+    with pytest.raises(ValueError, match="load_replay_buffer"):
+        loaded.learn(20, reset_num_timesteps=False)  # training needs the replay back
+    loaded.load_replay_buffer(tmp_path / "replay")
+    loaded.learn(20, reset_num_timesteps=False)
+    assert loaded.n_model_updates > model.n_model_updates
+
+
+def test_nan_loss_stops_with_the_loss_name_and_update_number():
+    class NanReward(PixelPointMass):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            return obs, float("nan"), terminated, truncated, info
+
+    model = fast_model(NanReward(episode_length=20))
+    with pytest.raises(NonFiniteLossError, match="The ae loss is nan at ae update 1"):
+        model.learn(100)
+
+
+class _Discrete(PixelPointMass):
+    def __init__(self):
+        super().__init__()
+        self.action_space = spaces.Discrete(3)
+
+
+class _Sized(PixelPointMass):
+    def __init__(self, shape):
+        super().__init__()
+        self.observation_space = spaces.Box(0, 255, shape, np.uint8)
+
+
+class _DictObs(PixelPointMass):
+    def __init__(self, key):
+        super().__init__()
+        self.observation_space = spaces.Dict({key: spaces.Box(0, 255, (64, 64, 3), np.uint8)})
+
+
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        (lambda: gym.make("Pendulum-v1"), "learns from 64x64 RGB images"),
+        (lambda: _DictObs("pixels"), "Dict without an 'image' entry"),
+        (lambda: _Sized((84, 84, 3)), "ResizeObservation"),
+        (lambda: _Sized((64, 64, 1)), "64x64x3"),
+        (lambda: _Discrete(), "continuous \\(Box\\) action space"),
+    ],
+)
+def test_bad_input_is_a_clear_error(env, message):
+    with pytest.raises(ValueError, match=message):
+        MWM(env(), preset="tiny")
+
+
+def test_dict_observations_with_an_image_key():
+    class DictEnv(PixelPointMass):
+        def __init__(self):
+            super().__init__(episode_length=20)
+            self.observation_space = spaces.Dict({"image": spaces.Box(0, 255, (64, 64, 3), np.uint8)})
+
+        def reset(self, **kwargs):
+            obs, info = super().reset(**kwargs)
+            return {"image": obs}, info
+
+        def step(self, action):
+            obs, *rest = super().step(action)
+            return {"image": obs}, *rest
+
+    model = fast_model(DictEnv())
+    model.learn(70)
+    assert model.n_model_updates > 0
+    action, _ = model.predict(DictEnv().reset(seed=0)[0])
+    assert action.shape == (2,)
