@@ -1,10 +1,20 @@
 """sb3-mwm: Masked World Models (Seo et al., CoRL 2022) as a Stable-Baselines3 algorithm."""
 
 from sb3_mwm.common.config import MWMConfig, get_config
+from sb3_mwm.dreamerv2 import DreamerV2, DreamerV2Policy
 from sb3_mwm.envs import register_envs
 from sb3_mwm.mwm import MWM, MWMPolicy
 from sb3_mwm.version import __version__
 
 register_envs()
 
-__all__ = ["MWM", "MWMConfig", "MWMPolicy", "__version__", "get_config", "register_envs"]
+__all__ = [
+    "DreamerV2",
+    "DreamerV2Policy",
+    "MWM",
+    "MWMConfig",
+    "MWMPolicy",
+    "__version__",
+    "get_config",
+    "register_envs",
+]

@@ -1,4 +1,4 @@
-"""The tiny preset learns the pixel point-mass task, for two seeds, within CI time."""
+"""The tiny preset of MWM and of DreamerV2 learns the pixel point-mass task, for two seeds each, within CI time."""
 
 import multiprocessing as mp
 import os
@@ -10,17 +10,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 3000  # policy steps: 500 random, then 1 250 training iterations (train_freq 2)
 
 
-def _train_and_evaluate(seed: int) -> tuple[float, float]:
+def _train_and_evaluate(job: tuple[str, int]) -> tuple[float, float]:
+    algo_name, seed = job
     sys.path.insert(0, ROOT)
     import torch
 
     torch.set_num_threads(1)  # the two seeds run side by side on two cores
     from stable_baselines3.common.evaluation import evaluate_policy
 
-    from sb3_mwm import MWM
+    import sb3_mwm
     from tests.pointmass import PixelPointMass
 
-    model = MWM(PixelPointMass(), preset="tiny", seed=seed)
+    model = getattr(sb3_mwm, algo_name)(PixelPointMass(), preset="tiny", seed=seed)
     model.learn(STEPS)
     learned, _ = evaluate_policy(model, PixelPointMass(), n_eval_episodes=10, deterministic=True, warn=False)
     env, rng, returns = PixelPointMass(), np.random.default_rng(seed), []
@@ -34,9 +35,13 @@ def _train_and_evaluate(seed: int) -> tuple[float, float]:
     return float(learned), float(np.mean(returns))
 
 
-def test_tiny_preset_learns_the_pixel_point_mass_for_two_seeds():
+def test_tiny_presets_learn_the_pixel_point_mass_for_two_seeds():
+    jobs = [(algo, seed) for algo in ("MWM", "DreamerV2") for seed in (0, 1)]
     with mp.get_context("spawn").Pool(2) as pool:
-        results = pool.map(_train_and_evaluate, [0, 1])
-    for seed, (learned, random) in enumerate(results):
+        results = pool.map(_train_and_evaluate, jobs, chunksize=1)
+    failures = []
+    for (algo, seed), (learned, random) in zip(jobs, results):
         # Returns are minus the distance to the goal summed over 50 steps: random ~ -35, perfect ~ -5.
-        assert learned > 0.6 * random, f"seed {seed}: learned {learned:.1f} vs random {random:.1f}"
+        if not learned > 0.6 * random:
+            failures.append(f"{algo} seed {seed}: learned {learned:.1f} vs random {random:.1f}")
+    assert not failures, failures

@@ -295,3 +295,13 @@ def test_world_model_reward_head_fits_a_short_sequence():
         losses.append(metrics["reward_loss"].item())
     assert losses[-1] < 0.1 * losses[0] and losses[-1] < 0.05
     np.testing.assert_array_less(0, np.array(losses))
+
+
+def test_parameter_count_helper():
+    from sb3_mwm.common.utils import format_parameter_counts, parameter_counts
+
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config())
+    counts = parameter_counts(policy)
+    assert counts["total"] == count_parameters(policy)
+    assert counts["total_without_target"] == counts["total"] - counts["target_critic"]
+    assert "autoencoder" in format_parameter_counts(counts)

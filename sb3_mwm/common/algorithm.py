@@ -49,7 +49,9 @@ def preset_for(env: Any) -> str:
     return suite_of(_env_id(env) or "") or "metaworld"
 
 
-def check_spaces(observation_space: spaces.Space, action_space: spaces.Space, image_key: str = "image") -> str | None:
+def check_spaces(
+    observation_space: spaces.Space, action_space: spaces.Space, image_key: str = "image", name: str = "MWM"
+) -> str | None:
     """Raise a clear error unless the spaces are 64x64 RGB uint8 frames and continuous actions.
 
     Returns the Dict key of the image (``None`` for a Box observation space).
@@ -60,26 +62,26 @@ def check_spaces(observation_space: spaces.Space, action_space: spaces.Space, im
         if image_key not in space.spaces:
             raise ValueError(
                 f"The observation space is a Dict without an {image_key!r} entry (keys: {list(space.spaces)}): "
-                "MWM learns from pixels; pass image_key='<your image key>'."
+                f"{name} learns from pixels; pass image_key='<your image key>'."
             )
         key, space = image_key, space.spaces[image_key]
     if not isinstance(space, spaces.Box) or len(space.shape) != 3:
         raise ValueError(
-            f"MWM learns from 64x64 RGB images, but the observation space is {observation_space}: "
+            f"{name} learns from 64x64 RGB images, but the observation space is {observation_space}: "
             "wrap a state-based env with a renderer (e.g. gymnasium.wrappers.AddRenderObservation)."
         )
     channels_first = space.shape[0] == 3 and space.shape[-1] != 3
     height, width, channels = (space.shape[1], space.shape[2], space.shape[0]) if channels_first else space.shape
     if space.dtype != np.uint8:
-        raise ValueError(f"MWM expects uint8 frames in [0, 255], got dtype {space.dtype}.")
+        raise ValueError(f"{name} expects uint8 frames in [0, 255], got dtype {space.dtype}.")
     if (height, width, channels) != (IMAGE_SIZE, IMAGE_SIZE, 3):
         raise ValueError(
-            f"MWM expects 64x64x3 RGB frames, got {(height, width, channels)} (H, W, C): resize them with "
+            f"{name} expects 64x64x3 RGB frames, got {(height, width, channels)} (H, W, C): resize them with "
             "gymnasium.wrappers.ResizeObservation(env, (64, 64)) (and keep 3 colour channels)."
         )
     if not isinstance(action_space, spaces.Box):
         raise ValueError(
-            f"MWM needs a continuous (Box) action space, got {action_space}: the actor learns by "
+            f"{name} needs a continuous (Box) action space, got {action_space}: the actor learns by "
             "backpropagating returns through the dynamics, which needs continuous actions."
         )
     if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
@@ -92,6 +94,8 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
     default_policy: ClassVar[str] = ""
+    # The algorithm's own settings, applied over the suite preset and under the user's overrides.
+    config_defaults: ClassVar[dict[str, Any]] = {}
     policy: Any
 
     def __init__(
@@ -121,7 +125,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         if env is None and policy is not None and not (isinstance(policy, type) or policy in self.policy_aliases):
             policy, env = None, policy
         policy = policy if policy is not None else self.default_policy
-        config = get_config(preset or preset_for(env), **config_overrides)
+        config = get_config(preset or preset_for(env), **{**self.config_defaults, **config_overrides})
         # SB3's arguments keep their meaning; left out, they come from the preset.
         config = config.replace(
             buffer_size=config.buffer_size if buffer_size is None else buffer_size,
@@ -156,7 +160,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
             supported_action_spaces=None,
         )
         if self.env is not None:
-            self.image_key = check_spaces(self.observation_space, self.action_space, image_key)
+            self.image_key = check_spaces(self.observation_space, self.action_space, image_key, type(self).__name__)
         self.n_model_updates = 0
         self.n_behavior_updates = 0
         self._rssm_state = None

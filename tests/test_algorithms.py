@@ -1,4 +1,4 @@
-"""MWM through the Stable-Baselines3 API: construction, learning loop, callbacks, logging, saving."""
+"""MWM and DreamerV2 through the Stable-Baselines3 API: construction, learning, callbacks, logging, saving."""
 
 import json
 import os
@@ -16,7 +16,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 import sb3_mwm  # noqa: F401
-from sb3_mwm import MWM, MWMPolicy
+from sb3_mwm import MWM, DreamerV2, DreamerV2Policy, MWMPolicy
 from sb3_mwm.common.optim import NonFiniteLossError
 from tests.pointmass import PixelPointMass
 
@@ -25,8 +25,17 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = dict(preset="tiny", learning_starts=60, ae_init_updates=3, batch_length=8, batch_size=4, ae_batch_size=16)
 
 
-def fast_model(env=None, **kwargs):
-    return MWM(env if env is not None else PixelPointMass(episode_length=20), **{**FAST, "seed": 0, **kwargs})
+ALGOS = [MWM, DreamerV2]
+algos = pytest.mark.parametrize("algo", ALGOS, ids=["mwm", "dreamerv2"])
+
+
+def fast_model(algo=MWM, env=None, **kwargs):
+    return algo(env if env is not None else PixelPointMass(episode_length=20), **{**FAST, "seed": 0, **kwargs})
+
+
+def ae_updates(model):
+    """Autoencoder updates of an MWM model; DreamerV2 has none."""
+    return getattr(model, "n_ae_updates", 0)
 
 
 def test_construction_forms_and_presets():
@@ -48,12 +57,23 @@ def test_construction_forms_and_presets():
     assert MWM("MetaWorldPush-v2", batch_size=7, _init_setup_model=False).config.batch_size == 7
     with pytest.raises(TypeError, match="Unknown MWM option"):
         MWM("MetaWorldReach-v2", preset="tiny", mask_ration=0.5)
+    dreamer = DreamerV2("MetaWorldReach-v2", preset="tiny")
+    assert isinstance(dreamer.policy, DreamerV2Policy) and not hasattr(dreamer.policy, "autoencoder")
+    # DreamerV2's own KL and prior settings over the preset; the user's overrides win.
+    assert dreamer.config.img_in_activation and dreamer.config.free_bits == 1.0
+    assert (
+        not dreamer.config.free_bits_per_element
+        and not MWM("MetaWorldReach-v2", preset="tiny").config.img_in_activation
+    )
+    assert DreamerV2("DreamerV2Policy", PixelPointMass(), preset="tiny", free_bits=0.5).config.free_bits == 0.5
 
 
-def test_paper_size_model_builds_for_push():
+def test_paper_size_models_build_for_push():
     model = MWM("MetaWorldPush-v2")
     total = sum(p.numel() for p in model.policy.parameters())
     assert 23e6 <= total <= 27.5e6 and model.replay_buffer is None  # replay allocated on first learn
+    dreamer = DreamerV2("MetaWorldPush-v2")
+    assert abs(sum(p.numel() for p in dreamer.policy.parameters()) - 33.2e6) < 0.3e6  # the paper's 33.2 M
 
 
 class _Stop(BaseCallback):
@@ -65,35 +85,26 @@ class _Stop(BaseCallback):
         return self.num_timesteps < self.at
 
 
-def test_learn_with_two_envs_callbacks_logger_and_tensorboard(tmp_path):
+@algos
+def test_learn_with_two_envs_callbacks_logger_and_tensorboard(algo, tmp_path):
     env = make_vec_env(lambda: PixelPointMass(episode_length=20), n_envs=2, seed=0)
-    model = fast_model(env, tensorboard_log=str(tmp_path / "tb"))
+    model = fast_model(algo, env, tensorboard_log=str(tmp_path / "tb"))
     model.set_logger(configure(str(tmp_path / "log"), ["csv", "tensorboard"]))
     checkpoint = CheckpointCallback(save_freq=50, save_path=str(tmp_path / "ckpt"), name_prefix="mwm")
     evaluation = EvalCallback(
         PixelPointMass(episode_length=20), eval_freq=60, n_eval_episodes=2, log_path=str(tmp_path / "eval"), verbose=0
     )
     model.learn(160, callback=[checkpoint, evaluation], log_interval=1)
-    assert model.num_timesteps == 160 and model.ae_initialized
-    assert model.n_ae_updates == 3 + model.n_model_updates and model.n_model_updates > 0
+    assert model.num_timesteps == 160 and model.n_model_updates > 0
+    if algo is MWM:
+        assert model.ae_initialized and model.n_ae_updates == 3 + model.n_model_updates
     assert list((tmp_path / "ckpt").glob("mwm_*_steps.zip"))
     assert evaluation.evaluations_results and len(evaluation.evaluations_successes[0]) == 2
     header = (tmp_path / "log" / "progress.csv").read_text().splitlines()[0].split(",")
-    for key in [
-        "train/ae_loss",
-        "train/model_loss",
-        "train/kl",
-        "train/actor_loss",
-        "train/critic_loss",
-        "train/actor_entropy",
-        "train/imagined_return",
-        "train/time_ae_ms",
-        "train/time_model_ms",
-        "train/time_behavior_ms",
-        "train/model_grad_norm",
-        "time/fps",
-        "rollout/success_rate",
-    ]:
+    keys = ["train/ae_loss", "train/time_ae_ms"] if algo is MWM else []
+    keys += ["train/model_loss", "train/kl", "train/actor_loss", "train/critic_loss", "train/actor_entropy"]
+    keys += ["train/imagined_return", "train/time_model_ms", "train/time_behavior_ms", "train/model_grad_norm"]
+    for key in [*keys, "time/fps", "rollout/success_rate"]:
         assert key in header, key
     assert list((tmp_path / "log").glob("events.out.tfevents.*"))
     # Every stored window is still a valid sequence of one env.
@@ -101,8 +112,9 @@ def test_learn_with_two_envs_callbacks_logger_and_tensorboard(tmp_path):
     assert batch.observation.dtype == np.uint8 and batch.is_first[:, 0].all()
 
 
-def test_callback_returning_false_stops_training():
-    model = fast_model()
+@algos
+def test_callback_returning_false_stops_training(algo):
+    model = fast_model(algo)
     model.learn(500, callback=_Stop(at=30))
     assert model.num_timesteps == 30 and model.n_model_updates == 0
     assert model.replay_buffer.count[0] == 30 + 2  # every step, the last one included, and two reset frames
@@ -118,8 +130,9 @@ def test_metaworld_reach_learns_briefly_and_logs_success(tmp_path):
     env.close()
 
 
-def test_predict_carries_the_rssm_state_and_evaluate_policy_works():
-    model = fast_model()
+@algos
+def test_predict_carries_the_rssm_state_and_evaluate_policy_works(algo):
+    model = fast_model(algo)
     model.learn(80)
     env = PixelPointMass(episode_length=20)
     obs, _ = env.reset(seed=0)
@@ -148,7 +161,7 @@ def test_actions_rescaled_to_the_env_bounds():
             assert np.all(action >= -3) and np.all(action <= 5)
             return super().step((np.asarray(action) - 1) / 4)
 
-    model = fast_model(Wide())
+    model = fast_model(MWM, Wide())
     model.learn(80)
     assert model.replay_buffer.data["action"][: model.replay_buffer.count[0]].min() >= -1
     action, _ = model.predict(Wide().reset(seed=0)[0])
@@ -158,9 +171,9 @@ def test_actions_rescaled_to_the_env_bounds():
 _LOAD_AND_ACT = """
 import json, sys, numpy as np, torch
 sys.path.insert(0, {root!r})
-from sb3_mwm import MWM
+import sb3_mwm
 from tests.pointmass import PixelPointMass
-model = MWM.load({path!r}, env=PixelPointMass(episode_length=20))
+model = getattr(sb3_mwm, {algo!r}).load({path!r}, env=PixelPointMass(episode_length=20))
 env = PixelPointMass(episode_length=20)
 obs, _ = env.reset(seed=3)
 state, actions = None, []
@@ -184,16 +197,18 @@ def _actions(model):
     return actions
 
 
-def test_save_load_in_a_new_process_gives_identical_actions_and_optimisers(tmp_path):
-    model = fast_model()
+@algos
+def test_save_load_in_a_new_process_gives_identical_actions_and_optimisers(algo, tmp_path):
+    model = fast_model(algo)
     model.learn(100)
     path = str(tmp_path / "model.zip")
     model.save(path)
-    code = _LOAD_AND_ACT.format(root=ROOT, path=path)
+    code = _LOAD_AND_ACT.format(root=ROOT, path=path, algo=algo.__name__)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout.strip().splitlines()[-1]) == _actions(model)
-    loaded = MWM.load(path, env=PixelPointMass(episode_length=20))
+    loaded = algo.load(path, env=PixelPointMass(episode_length=20))
+    assert len(model.policy.optimizer_names()) == (4 if algo is MWM else 3)
     for name in model.policy.optimizer_names():
         mine, theirs = getattr(model.policy, name).state_dict(), getattr(loaded.policy, name).state_dict()
         assert mine["updates"] == theirs["updates"] > 0
@@ -202,19 +217,22 @@ def test_save_load_in_a_new_process_gives_identical_actions_and_optimisers(tmp_p
     assert torch.equal(
         model.policy.actor_critic.reward_normalizer.magnitude, loaded.policy.actor_critic.reward_normalizer.magnitude
     )
-    assert loaded.ae_initialized and loaded.n_model_updates == model.n_model_updates
+    assert loaded.n_model_updates == model.n_model_updates and ae_updates(loaded) == ae_updates(model)
+    if algo is MWM:
+        assert loaded.ae_initialized
     assert int(loaded.policy.actor_critic.critic_updates) == int(model.policy.actor_critic.critic_updates)
 
 
-def test_resume_continues_the_schedule(tmp_path):
-    model = fast_model()
+@algos
+def test_resume_continues_the_schedule(algo, tmp_path):
+    model = fast_model(algo)
     model.learn(100)
     model.save(tmp_path / "model")
     model.save_replay_buffer(tmp_path / "replay")
     rows_before = int(model.replay_buffer.count[0])
-    ae_before, model_before = model.n_ae_updates, model.n_model_updates
+    ae_before, model_before = ae_updates(model), model.n_model_updates
 
-    loaded = MWM.load(tmp_path / "model", env=PixelPointMass(episode_length=20))
+    loaded = algo.load(tmp_path / "model", env=PixelPointMass(episode_length=20))
     loaded.load_replay_buffer(tmp_path / "replay")
     sampled_randomly = []
     original = loaded.action_space.sample
@@ -223,25 +241,28 @@ def test_resume_continues_the_schedule(tmp_path):
     assert loaded.num_timesteps == 140
     assert not sampled_randomly  # no second exploration phase
     new_iterations = loaded.n_model_updates - model_before
-    assert new_iterations > 0 and loaded.n_ae_updates - ae_before == new_iterations  # no second AE init
+    assert new_iterations > 0
+    if algo is MWM:
+        assert loaded.n_ae_updates - ae_before == new_iterations  # no second AE initialisation
     buffer = loaded.replay_buffer
     assert buffer.count[0] == rows_before + 2 + 40  # the env was reset: 40 steps in two new 20-step episodes
     assert buffer.data["is_first"][rows_before, 0]  # ... flagged, so no window crosses silently
 
 
-def test_ctrl_c_leaves_a_model_that_can_be_saved(tmp_path):
+@algos
+def test_ctrl_c_leaves_a_model_that_can_be_saved(algo, tmp_path):
     class Interrupt(BaseCallback):
         def _on_step(self):
             if self.num_timesteps == 70:
                 raise KeyboardInterrupt
             return True
 
-    model = fast_model()
+    model = fast_model(algo)
     with pytest.raises(KeyboardInterrupt):
         model.learn(200, callback=Interrupt())
     model.save(tmp_path / "interrupted")
     model.save_replay_buffer(tmp_path / "replay")
-    loaded = MWM.load(tmp_path / "interrupted", env=PixelPointMass(episode_length=20))
+    loaded = algo.load(tmp_path / "interrupted", env=PixelPointMass(episode_length=20))
     assert loaded.num_timesteps == 70
     with pytest.raises(ValueError, match="load_replay_buffer"):
         loaded.learn(20, reset_num_timesteps=False)  # training needs the replay back
@@ -250,14 +271,16 @@ def test_ctrl_c_leaves_a_model_that_can_be_saved(tmp_path):
     assert loaded.n_model_updates > model.n_model_updates
 
 
-def test_nan_loss_stops_with_the_loss_name_and_update_number():
+@algos
+def test_nan_loss_stops_with_the_loss_name_and_update_number(algo):
     class NanReward(PixelPointMass):
         def step(self, action):
             obs, reward, terminated, truncated, info = super().step(action)
             return obs, float("nan"), terminated, truncated, info
 
-    model = fast_model(NanReward(episode_length=20))
-    with pytest.raises(NonFiniteLossError, match="The ae loss is nan at ae update 1"):
+    model = fast_model(algo, NanReward(episode_length=20))
+    first = "ae" if algo is MWM else "model"  # the first loss to see the reward
+    with pytest.raises(NonFiniteLossError, match=f"The {first} loss is nan at {first} update 1"):
         model.learn(100)
 
 
@@ -289,9 +312,10 @@ class _DictObs(PixelPointMass):
         (lambda: _Discrete(), "continuous \\(Box\\) action space"),
     ],
 )
-def test_bad_input_is_a_clear_error(env, message):
+@algos
+def test_bad_input_is_a_clear_error(algo, env, message):
     with pytest.raises(ValueError, match=message):
-        MWM(env(), preset="tiny")
+        algo(env(), preset="tiny")
 
 
 def test_dict_observations_with_an_image_key():
@@ -308,7 +332,7 @@ def test_dict_observations_with_an_image_key():
             obs, *rest = super().step(action)
             return {"image": obs}, *rest
 
-    model = fast_model(DictEnv())
+    model = fast_model(MWM, DictEnv())
     model.learn(70)
     assert model.n_model_updates > 0
     action, _ = model.predict(DictEnv().reset(seed=0)[0])

@@ -1,0 +1,26 @@
+"""DreamerV2Policy: a CNN world model on pixels with the same RSSM and actor-critic as MWM."""
+
+from __future__ import annotations
+
+import torch
+
+from sb3_mwm.common.policies import DreamerPolicy
+from sb3_mwm.common.world_model import WorldModel
+from sb3_mwm.dreamerv2.networks import ConvDecoder, ConvEncoder, scale_images
+
+
+class DreamerV2Policy(DreamerPolicy):
+    """DreamerV2 (Hafner et al., 2021) with the paper's larger networks: CNN encoder, pixel decoder.
+
+    See :class:`~sb3_mwm.common.policies.DreamerPolicy` for the parameters.
+    """
+
+    def build_world_model(self) -> WorldModel:
+        config = self.config
+        encoder = ConvEncoder(config)
+        decoder = ConvDecoder(config.feature_size, config)
+        return WorldModel(encoder, decoder, encoder.out_dim, self.action_dim, config)
+
+    def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        images = scale_images(frames)  # (B, T, C, H, W); the decoder reconstructs the same pixels
+        return images, images

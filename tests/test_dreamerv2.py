@@ -1,0 +1,72 @@
+"""The DreamerV2 baseline's own parts: CNN encoder/decoder, pixel gradients, gradient isolation."""
+
+import torch
+
+from sb3_mwm.common.config import get_config
+from sb3_mwm.common.utils import parameter_counts
+from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
+from sb3_mwm.dreamerv2.networks import ConvDecoder, ConvEncoder, scale_images
+from sb3_mwm.dreamerv2.policies import DreamerV2Policy
+from tests.helpers import ACTION_SPACE, OBS_SPACE, random_batch, tiny_config
+
+
+def tiny_dreamer():
+    return DreamerV2Policy(OBS_SPACE, ACTION_SPACE, config=tiny_config(**DREAMERV2_OVERRIDES))
+
+
+def _grads(module):
+    return [p.grad for p in module.parameters() if p.grad is not None and p.grad.abs().sum() > 0]
+
+
+def test_cnn_shapes_and_image_scale():
+    config = get_config("tiny")
+    encoder, decoder = ConvEncoder(config), ConvDecoder(config.feature_size, config)
+    frames = torch.randint(0, 256, (2, 3, 3, 64, 64), dtype=torch.uint8)
+    images = scale_images(frames)
+    assert images.min() >= -0.5 and images.max() <= 0.5
+    assert encoder(images).shape == (2, 3, encoder.out_dim) and encoder.out_dim == 32 * config.cnn_depth
+    feature = torch.randn(2, 3, config.feature_size)
+    assert decoder(feature).shape == (2, 3, 3, 64, 64) and decoder.loss(feature, images).shape == (2, 3)
+
+
+def test_paper_size_matches_the_paper():
+    policy = DreamerV2Policy(OBS_SPACE, ACTION_SPACE, config=get_config("metaworld", **DREAMERV2_OVERRIDES))
+    counts = parameter_counts(policy)
+    assert abs(counts["total"] - 33.2e6) < 0.3e6  # the MWM paper's DreamerV2: 33.2 M
+    assert "autoencoder" not in counts
+
+
+def test_pixels_train_the_whole_world_model_and_nothing_else():
+    torch.manual_seed(0)
+    policy = tiny_dreamer()
+    batch = random_batch()
+    inputs, target = policy.model_inputs(batch["observation"])
+    loss, post, _ = policy.world_model.loss(
+        inputs, target, batch["action"], batch["reward"], batch["is_first"], batch["is_terminal"]
+    )
+    loss.backward()
+    # The decoder is a grad head: the encoder learns from the pixel reconstruction.
+    assert _grads(policy.world_model.encoder) and _grads(policy.world_model.rssm) and _grads(policy.world_model.decoder)
+    assert not _grads(policy.actor_critic)
+    policy.zero_grad(set_to_none=True)
+    start = {k: v.detach().flatten(0, 1) for k, v in post.items()}
+    actor_loss, critic_loss, _ = policy.actor_critic.losses(policy.world_model, start)
+    actor_loss.backward(retain_graph=True)
+    assert (
+        _grads(policy.actor_critic.actor) and not _grads(policy.world_model) and not _grads(policy.actor_critic.critic)
+    )
+    policy.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    assert _grads(policy.actor_critic.critic) and not _grads(policy.actor_critic.actor)
+
+
+def test_world_model_fits_a_fixed_batch():
+    torch.manual_seed(0)
+    policy = tiny_dreamer()
+    batch = random_batch(batch=2, length=6)
+    batch["observation"] = torch.zeros_like(batch["observation"])
+    batch["observation"][:, :, 1, 16:48, 16:48] = 200
+    first = policy.world_model_update(batch)[1]["reconstruction_loss"].item()
+    for _ in range(60):
+        last = policy.world_model_update(batch)[1]["reconstruction_loss"].item()
+    assert last < 0.5 * first
