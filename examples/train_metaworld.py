@@ -77,9 +77,8 @@ def main() -> None:
         warn=False,
         callback=lambda local, _: local["done"] and successes.append(local["info"].get("is_success", False)),
     )
-    print(
-        f"Evaluation over {args.eval_episodes} episodes: return {mean_return:.1f}, success rate {sum(successes) / len(successes):.2f}"
-    )
+    success_rate = sum(successes) / max(len(successes), 1)
+    print(f"Evaluation over {args.eval_episodes} episodes: return {mean_return:.1f}, success rate {success_rate:.2f}")
 
     model.save(args.save)
     print(f"Saved to {args.save}.zip; reload with MWM.load({args.save!r}, env=gym.make({env_id!r}))")
