@@ -132,6 +132,15 @@ def test_all_fifty_metaworld_tasks_construct_reset_and_step():
         env.close()
 
 
+def test_all_dmc_tasks_construct_reset_and_step():
+    for name in registered_ids()["dmc"]:
+        env = gym.make(name, fast_render=True)
+        obs, _ = env.reset(seed=0)
+        obs, reward, _, _, _ = env.step(env.action_space.sample())
+        assert obs.shape == (64, 64, 3) and np.isfinite(reward), name
+        env.close()
+
+
 def test_check_env_passes():
     for name in ["MetaWorldReach-v2", "DMCWalkerWalk-v0"]:
         env = gym.make(name, fast_render=True)

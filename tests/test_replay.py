@@ -147,3 +147,19 @@ def test_save_and_load_including_the_unfinished_episode(tmp_path):
         SequenceReplayBuffer(100, OBS, ACT, storage="memory").load(tmp_path / "saved")
     with pytest.raises(FileNotFoundError):
         buffer.load(tmp_path / "nothing")
+
+
+def test_own_temporary_disk_folder_is_removed_with_the_buffer(tmp_path):
+    import gc
+
+    buffer = SequenceReplayBuffer(100, OBS, ACT, storage="disk")
+    folder = buffer.directory
+    fill(buffer, [[5]])
+    assert (folder / "observation.npy").exists()
+    del buffer
+    gc.collect()
+    assert not folder.exists()
+    kept = SequenceReplayBuffer(100, OBS, ACT, storage="disk", directory=tmp_path / "mine")
+    del kept
+    gc.collect()
+    assert (tmp_path / "mine" / "observation.npy").exists()

@@ -8,6 +8,7 @@ import os
 import pathlib
 import shutil
 import tempfile
+import weakref
 from typing import NamedTuple
 
 import numpy as np
@@ -103,6 +104,9 @@ class SequenceReplayBuffer:
         if self.storage == "disk":
             self.directory = pathlib.Path(directory or tempfile.mkdtemp(prefix="sb3_mwm_replay_"))
             self.directory.mkdir(parents=True, exist_ok=True)
+            if directory is None:
+                # A folder we made ourselves goes away with the buffer (or at exit); a user's folder stays.
+                weakref.finalize(self, shutil.rmtree, str(self.directory), ignore_errors=True)
             free = shutil.disk_usage(self.directory).free
             if self.nbytes > free:
                 raise MemoryError(
