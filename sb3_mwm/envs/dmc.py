@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_mwm.envs.rendering import close_at_exit, set_fast_visuals
+from sb3_mwm.envs.rendering import PixelEnv, close_at_exit, set_fast_visuals
 
 # The standard pixel benchmark, as (domain, task); ids are DMC<Domain><Task>-v0.
 DMC_TASKS: dict[str, tuple[str, str]] = {
@@ -36,7 +36,7 @@ DMC_TASKS: dict[str, tuple[str, str]] = {
 _DEFAULT_CAMERA = {"quadruped": 2}
 
 
-class DMCEnv(gym.Env):
+class DMCEnv(PixelEnv):
     """A DeepMind Control Suite task as a pixel ``gym.Env``.
 
     64x64 RGB frames (uint8, HWC) from the domain's default camera, action repeat 2 (rewards
@@ -122,14 +122,6 @@ class DMCEnv(gym.Env):
         self._done = terminated or truncated
         self._frame = self._render_frame(self.size)
         return self._frame, total_reward, terminated, truncated, {}
-
-    def render(self):
-        """The current frame at ``render_size`` (RGB uint8)."""
-        if self._frame is None:
-            raise RuntimeError("Call reset() before render().")
-        if self.render_size == self.size:
-            return self._frame.copy()
-        return self._render_frame(self.render_size)
 
     def close(self):
         """Release the GL contexts (they are re-created if the env is used again)."""

@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_mwm.envs.rendering import close_at_exit, set_fast_visuals
+from sb3_mwm.envs.rendering import PixelEnv, close_at_exit, set_fast_visuals
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def _check_task(task: str) -> str:
     return task
 
 
-class MetaWorldEnv(gym.Env):
+class MetaWorldEnv(PixelEnv):
     """A Meta-World v3 task with the MWM paper's pixel protocol.
 
     64x64 RGB frames (uint8, HWC) from the moved ``corner2`` camera, action repeat 2 (rewards summed,
@@ -186,14 +186,6 @@ class MetaWorldEnv(gym.Env):
         if truncated:
             info["is_success"] = self._episode_success
         return self._frame, total_reward, False, truncated, info
-
-    def render(self):
-        """The current frame at ``render_size`` (RGB uint8)."""
-        if self._frame is None:
-            raise RuntimeError("Call reset() before render().")
-        if self.render_size == self.size:
-            return self._frame.copy()
-        return self._render_frame(self.render_size)
 
     def close(self):
         """Release the GL contexts (renderers are re-created if the env is used again)."""

@@ -6,6 +6,9 @@ import atexit
 import os
 import weakref
 
+import gymnasium as gym
+import numpy as np
+
 # EGL works headless with Mesa (llvmpipe) as a fresh Debian machine comes; users may pick osmesa.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -42,3 +45,25 @@ def _close_open_envs() -> None:
             env.close()
         except Exception:  # noqa: BLE001 - best effort at exit
             pass
+
+
+class PixelEnv(gym.Env):
+    """Base of the MuJoCo pixel wrappers: ``render()`` returns the current frame at ``render_size``.
+
+    Subclasses set ``size``, ``render_size`` and ``_frame`` and implement ``_render_frame(size)``.
+    """
+
+    size: tuple[int, int]
+    render_size: tuple[int, int]
+    _frame: np.ndarray | None = None
+
+    def _render_frame(self, size: tuple[int, int]) -> np.ndarray:
+        raise NotImplementedError
+
+    def render(self):
+        """The current frame at ``render_size`` (RGB uint8)."""
+        if self._frame is None:
+            raise RuntimeError("Call reset() before render().")
+        if self.render_size == self.size:
+            return self._frame.copy()
+        return self._render_frame(self.render_size)
