@@ -112,6 +112,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         replay_dir: str | None = None,
         image_key: str = "image",
         log_update_time: bool = True,
+        log_images_every: int = 0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -137,6 +138,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         self.replay_dir = replay_dir
         self.image_key: str | None = image_key
         self.log_update_time = log_update_time
+        self.log_images_every = log_images_every
         super().__init__(
             policy,
             env,
@@ -359,8 +361,28 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             for key, value in self._train_iteration(timings).items():
                 collected[key].append(value)
+        every = self.log_images_every
+        if every and (self._n_updates + gradient_steps) // every > self._n_updates // every:
+            self.log_images()
         self._n_updates += gradient_steps
         self._record(collected, timings, gradient_steps)
+
+    def image_batch(self, sequences: int = 4, length: int = 50) -> dict[str, torch.Tensor]:
+        """A (B, T) replay batch on the device for pictures (T capped by the replay's contents)."""
+        length = min(length, int(self.replay_buffer.count.max()))
+        return self._to_device(self.replay_buffer.sample(sequences, length)._asdict())
+
+    def log_images(self) -> None:
+        """Log the world model's open-loop predictions (5 frames observed, the rest imagined) as a video."""
+        from stable_baselines3.common.logger import Video
+
+        from sb3_mwm.common.visuals import prediction_video
+
+        self.policy.set_training_mode(False)
+        out = self.policy.open_loop(self.image_batch(), context=5)
+        video = prediction_video(out["true"], out["predicted"]).cpu()
+        self.logger.record("images/open_loop", Video(video, fps=10), exclude=("stdout", "log", "json", "csv"))
+        self.policy.set_training_mode(True)
 
     def _record(self, collected: dict[str, list[torch.Tensor]], timings: dict[str, float], iterations: int) -> None:
         if collected:

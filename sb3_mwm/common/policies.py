@@ -105,6 +105,30 @@ class DreamerPolicy(BasePolicy):
         with torch.no_grad():
             return self.world_model.encoder(self.model_inputs(frames)[0])
 
+    def decode_pixels(self, feature: torch.Tensor) -> torch.Tensor:
+        """(..., F) RSSM features -> (..., C, H, W) predicted frames in [0, 1] (for visualisation)."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def open_loop(self, batch: dict[str, torch.Tensor], context: int = 5) -> dict[str, torch.Tensor]:
+        """The world model's open-loop predictions (paper appendix E.2, Figure 7).
+
+        The first ``context`` frames of each (B, T) sequence are observed (posterior); the rest are
+        imagined with the replayed actions (prior). Returns (B, T, C, H, W) ``true`` and ``predicted``
+        frames in [0, 1].
+        """
+        frames = batch["observation"]
+        embed = self.embed_frames(frames[:, :context])
+        rssm = self.world_model.rssm
+        post, _ = rssm.observe(embed, batch["action"][:, :context], batch["is_first"][:, :context])
+        features = [rssm.feature(post)]
+        if frames.shape[1] > context:
+            last = {key: value[:, -1] for key, value in post.items()}
+            prior = rssm.imagine(batch["action"][:, context:], last)
+            features.append(rssm.feature(prior))
+        predicted = self.decode_pixels(torch.cat(features, 1))
+        return {"true": frames.float() / 255.0, "predicted": predicted}
+
     # --- updates (each returns detached scalar metrics; no host sync besides the finite check) ---
     def world_model_update(self, batch: dict[str, torch.Tensor]) -> tuple[State, dict[str, torch.Tensor]]:
         """One world-model step on a (B, T) batch -> (detached posterior states, metrics)."""

@@ -24,3 +24,8 @@ class DreamerV2Policy(DreamerPolicy):
     def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         images = scale_images(frames)  # (B, T, C, H, W); the decoder reconstructs the same pixels
         return images, images
+
+    @torch.no_grad()
+    def decode_pixels(self, feature: torch.Tensor) -> torch.Tensor:
+        """The pixel decoder's mean images, back in [0, 1]."""
+        return (self.world_model.decoder(feature) + 0.5).clamp(0, 1)

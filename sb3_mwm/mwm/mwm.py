@@ -39,6 +39,8 @@ class MWM(DreamerAlgorithm):
     :param replay_dir: folder of disk replay storage (a temporary one by default).
     :param image_key: the image entry when observations are a Dict.
     :param log_update_time: log each component's update time (synchronises CUDA around it).
+    :param log_images_every: every this many training iterations, log the AE reconstruction grid and the
+        world model's open-loop prediction video to the logger's image-capable outputs (0: never).
     :param stats_window_size: episodes averaged in the rollout statistics.
     :param tensorboard_log: TensorBoard log folder.
     :param policy_kwargs: extra arguments of the policy class.
@@ -79,6 +81,17 @@ class MWM(DreamerAlgorithm):
         for key, value in last.items():
             self.logger.record(f"train/init_{key}", float(value))
         self.ae_initialized = True
+
+    def log_images(self) -> None:
+        """Also log the autoencoder's input / masked input / reconstruction grid."""
+        from stable_baselines3.common.logger import Image
+
+        from sb3_mwm.common.visuals import reconstruction_grid
+
+        super().log_images()
+        frames, _ = self.replay_buffer.sample_frames(8)
+        grid = reconstruction_grid(self.policy.autoencoder, self._to_device({"frames": frames})["frames"]).cpu()
+        self.logger.record("images/reconstruction", Image(grid, "CHW"), exclude=("stdout", "log", "json", "csv"))
 
     def _train_iteration(self, timings: dict[str, float]) -> dict[str, torch.Tensor]:
         metrics = self._autoencoder_update(timings)

@@ -51,6 +51,14 @@ class MWMPolicy(DreamerPolicy):
         tokens = tokens.view(*lead, *tokens.shape[1:])
         return tokens, tokens
 
+    @torch.no_grad()
+    def decode_pixels(self, feature: torch.Tensor) -> torch.Tensor:
+        """Predicted z^{c,0} tokens decoded through the autoencoder's decoder (appendix E.2)."""
+        tokens = self.world_model.decoder(feature)  # (..., N, D)
+        lead = tokens.shape[:-2]
+        images = self.autoencoder.decode_features(tokens.reshape(-1, *tokens.shape[-2:]))
+        return images.view(*lead, *images.shape[1:])
+
     def autoencoder_update(self, frames: torch.Tensor, reward: torch.Tensor) -> dict[str, torch.Tensor]:
         """One AE step on (B, C, H, W) uint8 frames and their (B,) rewards (eq. 13)."""
         with self.autocast():
