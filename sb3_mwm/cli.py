@@ -9,7 +9,6 @@ python -m sb3_mwm video reach.zip MetaWorldReach-v2 --out reach.mp4 --prediction
 from __future__ import annotations
 
 import argparse
-import ast
 import os
 import pathlib
 import sys
@@ -41,16 +40,12 @@ def _make_env(env_id: str, fast_render: bool, **kwargs):
 
 
 def _parse_overrides(pairs: list[str]) -> dict:
-    overrides = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise CLIError(f"--config takes KEY=VALUE, got {pair!r}")
-        key, value = pair.split("=", 1)
-        try:
-            overrides[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            overrides[key] = value
-    return overrides
+    from sb3_mwm.common.config import parse_overrides
+
+    try:
+        return parse_overrides(pairs)
+    except ValueError as error:
+        raise CLIError(f"--config: {error}") from error
 
 
 def load_model(path: str, env):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -174,3 +175,17 @@ def get_config(preset: str = "metaworld", **overrides) -> MWMConfig:
     if preset not in PRESETS:
         raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
     return MWMConfig(preset=preset).replace(**PRESETS[preset]).replace(**overrides)
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    """``["mask_ratio=0.5"]`` -> ``{"mask_ratio": 0.5}``: values are read as Python literals, else kept as strings."""
+    overrides = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ValueError(f"expected KEY=VALUE, got {pair!r}")
+        key, value = pair.split("=", 1)
+        try:
+            overrides[key.strip()] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            overrides[key.strip()] = value
+    return overrides

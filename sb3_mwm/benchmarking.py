@@ -1,0 +1,421 @@
+"""Machinery of the benchmarks: resumable runs, local or Ray launchers, the paper's metric, summaries.
+
+Used by ``benchmarks/metaworld50.py`` and ``benchmarks/dmc.py``. A run is one (task, seed): it trains,
+evaluates every ``eval_every`` env steps, checkpoints the model and its replay, and writes its
+evaluation points in the schema of the authors' reference file, so that a killed run resumes from its
+last checkpoint and a finished one is skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import time
+from collections import defaultdict
+from collections.abc import Iterable
+
+import numpy as np
+
+REFERENCE_FILE = pathlib.Path(__file__).parent / "data" / "mwm_metaworld_scores.json"
+FINAL_POINTS = 5  # the paper's metric: mean of each run's last five evaluation points (last 100K env steps)
+
+
+# --- the paper's metric on the reference curves ---
+def load_reference(path: str | os.PathLike = REFERENCE_FILE) -> list[dict]:
+    """The authors' per-(task, seed, method) learning curves."""
+    return json.loads(pathlib.Path(path).read_text())
+
+
+def task_key(task: str) -> str:
+    """``"peg-insert-side"`` -> the reference file's ``"metaworld_peg_insert_side"``."""
+    return "metaworld_" + task.replace("-", "_")
+
+
+def key_task(key: str) -> str:
+    """Inverse of :func:`task_key`."""
+    return key.removeprefix("metaworld_").replace("_", "-")
+
+
+def final_score(values: list[float], last: int = FINAL_POINTS) -> float:
+    """Mean of the last ``last`` evaluation points."""
+    return float(np.mean(values[-last:])) if values else float("nan")
+
+
+def per_task_scores(records: Iterable[dict], metric: str = "success_rates") -> dict[str, dict[str, float]]:
+    """{method: {task: final score averaged over seeds}}."""
+    scores: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for record in records:
+        if record.get(metric):
+            scores[record["method"]][record["task"]].append(final_score(record[metric]))
+    return {method: {task: float(np.mean(v)) for task, v in tasks.items()} for method, tasks in scores.items()}
+
+
+def budget_groups() -> dict[int, list[str]]:
+    """{budget in env steps: [reference task keys]} from the paper's four difficulty groups."""
+    from sb3_mwm.envs import METAWORLD_BUDGETS
+
+    groups: dict[int, list[str]] = defaultdict(list)
+    for task, budget in METAWORLD_BUDGETS.items():
+        groups[budget].append(task_key(task))
+    return dict(sorted(groups.items()))
+
+
+def headline(scores: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+    """{method: {"all": mean over tasks, "500K": ..., "1M": ..., ...}} over the tasks each method has."""
+    out = {}
+    for method, tasks in scores.items():
+        row = {"all": float(np.mean(list(tasks.values())))}
+        for budget, keys in budget_groups().items():
+            present = [tasks[k] for k in keys if k in tasks]
+            row[_budget_label(budget)] = float(np.mean(present)) if present else float("nan")
+        out[method] = row
+    return out
+
+
+def _budget_label(budget: int) -> str:
+    return f"{budget // 1_000_000}M" if budget >= 1_000_000 else f"{budget // 1000}K"
+
+
+# --- provenance ---
+def environment_record(device: str, preset: str) -> dict:
+    """Library versions, device, git commit and preset, stored with every result."""
+    versions = {}
+    for name in ("sb3-mwm", "torch", "stable-baselines3", "gymnasium", "metaworld", "mujoco", "dm-control"):
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=pathlib.Path(__file__).parent, timeout=10
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    import torch
+
+    name = torch.cuda.get_device_name(0) if device.startswith("cuda") and torch.cuda.is_available() else "cpu"
+    return {"versions": versions, "device": device, "device_name": name, "git_commit": commit or None, "preset": preset}
+
+
+# --- one resumable run ---
+@dataclasses.dataclass
+class RunSpec:
+    """One (task, seed) run of a benchmark."""
+
+    env_id: str
+    task: str
+    """The name used in records (``metaworld_<task>`` for Meta-World, the env id otherwise)."""
+    seed: int
+    algo: str = "mwm"
+    budget: int = 500_000
+    """Env steps."""
+    preset: str | None = None
+    device: str = "auto"
+    out: str = "benchmarks/out"
+    eval_every: int = 20_000
+    """Env steps between evaluations."""
+    first_eval: int = 10_000
+    """Env steps of the first evaluation (the authors evaluate right after the 10K-step prefill)."""
+    eval_episodes: int = 10
+    checkpoint_every: int = 5
+    """Evaluation points between checkpoints of the model and its replay."""
+    action_repeat: int = 2
+    fast_render: bool = False
+    threads: int = 0
+    """torch threads in the worker (0: torch's default)."""
+    overrides: dict = dataclasses.field(default_factory=dict)
+    """MWMConfig fields."""
+    env_kwargs: dict = dataclasses.field(default_factory=dict)
+    """Extra ``gym.make`` arguments (e.g. a short ``episode_length`` for quick checks; not the paper's protocol)."""
+
+    @property
+    def name(self) -> str:
+        """Folder name of the run."""
+        return f"{self.algo}_{self.task}_seed{self.seed}"
+
+    @property
+    def folder(self) -> pathlib.Path:
+        """Where the run keeps its files."""
+        return pathlib.Path(self.out) / "runs" / self.name
+
+    def eval_points(self) -> list[int]:
+        """Policy steps after which the agent is evaluated."""
+        env_steps = range(self.first_eval, self.budget + 1, self.eval_every)
+        return [step // self.action_repeat for step in env_steps]
+
+
+def _write_json(path: pathlib.Path, data: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)  # atomic: a killed run never leaves half a file
+
+
+def read_result(spec: RunSpec) -> dict | None:
+    """The run's result file, if any."""
+    path = spec.folder / "result.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _evaluate(model, env, episodes: int, seed: int) -> tuple[float, float]:
+    from sb3_mwm.common.visuals import rollout
+
+    results = rollout(model, env, episodes=episodes, deterministic=True, seed=seed)
+    return float(np.mean([r["success"] for r in results])), float(np.mean([r["return"] for r in results]))
+
+
+def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
+    """Train and evaluate one run, resuming from its checkpoint; returns its result record.
+
+    ``max_points`` stops after that many new evaluation points (for tests of resumption).
+    """
+    import gymnasium as gym
+    import torch
+
+    from sb3_mwm import MWM, DreamerV2  # registers the envs too
+
+    if spec.threads:
+        torch.set_num_threads(spec.threads)
+    folder = spec.folder
+    folder.mkdir(parents=True, exist_ok=True)
+    result = read_result(spec)
+    if result is not None and result.get("finished"):
+        return result
+    algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[spec.algo]
+    kwargs = {"fast_render": spec.fast_render} if spec.env_id.startswith(("MetaWorld", "DMC")) else {}
+    env = gym.make(spec.env_id, **kwargs, **spec.env_kwargs)
+    checkpoint, replay = folder / "checkpoint.zip", folder / "replay"
+    if checkpoint.exists() and (replay / "meta.json").exists() and result is not None:
+        model = algorithm.load(checkpoint, env=env, device=spec.device)
+        model.load_replay_buffer(replay)
+    else:
+        model = algorithm(env, preset=spec.preset, seed=spec.seed, device=spec.device, **spec.overrides)
+        result = {
+            "task": spec.task,
+            "seed": spec.seed,
+            "method": spec.algo,
+            "steps": [],
+            "success_rates": [],
+            "returns": [],
+            "finished": False,
+            "budget": spec.budget,
+            **environment_record(str(model.device), model.config.preset),
+        }
+    # Evaluate on the training env itself (one env per process: several Meta-World renderers in one
+    # process corrupt frames upstream); the next learn() resets it and starts a new replay episode.
+    eval_env = model.env.envs[0].unwrapped
+    start, new_points = time.time(), 0
+    for point in spec.eval_points():
+        if point * spec.action_repeat in result["steps"]:
+            continue
+        if model.num_timesteps < point:
+            model.learn(point - model.num_timesteps, reset_num_timesteps=model.num_timesteps == 0)
+        success, episode_return = _evaluate(model, eval_env, spec.eval_episodes, seed=10_000 + len(result["steps"]))
+        model._last_obs = None  # the env was used for evaluation: reset it before training goes on
+        result["steps"].append(int(model.num_timesteps * spec.action_repeat))
+        result["success_rates"].append(success)
+        result["returns"].append(episode_return)
+        new_points += 1
+        last = point == spec.eval_points()[-1]
+        if last or len(result["steps"]) % spec.checkpoint_every == 0 or (max_points and new_points >= max_points):
+            _checkpoint(model, folder)
+        result["finished"] = last
+        result["seconds"] = result.get("seconds", 0.0) + time.time() - start
+        start = time.time()
+        _write_json(folder / "result.json", result)
+        _write_json(
+            folder / "progress.json",
+            {"policy_steps": model.num_timesteps, "total": spec.eval_points()[-1], "seconds": result["seconds"]},
+        )
+        if max_points and new_points >= max_points and not last:
+            break
+    if result["finished"]:
+        shutil.rmtree(replay, ignore_errors=True)  # the final model stays; the replay is large
+    env.close()
+    return result
+
+
+def _checkpoint(model, folder: pathlib.Path) -> None:
+    """Save replay then model, each swapped in atomically."""
+    replay, fresh, old = folder / "replay", folder / "replay.new", folder / "replay.old"
+    shutil.rmtree(fresh, ignore_errors=True)
+    model.save_replay_buffer(fresh)
+    if replay.exists():
+        os.replace(replay, old)
+    os.replace(fresh, replay)
+    shutil.rmtree(old, ignore_errors=True)
+    model.save(folder / "checkpoint.tmp.zip")
+    os.replace(folder / "checkpoint.tmp.zip", folder / "checkpoint.zip")
+
+
+# --- launchers ---
+def _run_in_worker(spec: RunSpec) -> dict:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return run_one(spec)
+
+
+def _status(specs: list[RunSpec], done: set[str], running: set[str], started: float, workers: int) -> str:
+    total_steps = done_steps = 0
+    lines = []
+    for spec in specs:
+        steps = spec.eval_points()[-1]
+        total_steps += steps
+        progress_file = spec.folder / "progress.json"
+        current = json.loads(progress_file.read_text())["policy_steps"] if progress_file.exists() else 0
+        done_steps += steps if spec.name in done else current
+        if spec.name in running:
+            lines.append(f"  {spec.name}: {current:,}/{steps:,} policy steps")
+    elapsed = time.time() - started
+    rate = done_steps / elapsed if elapsed > 0 and done_steps else 0.0
+    eta = (total_steps - done_steps) / rate if rate else float("nan")
+    queued = len(specs) - len(done) - len(running)
+    head = f"runs done {len(done)} / running {len(running)} / queued {queued}"
+    if rate:
+        eta_text = f"{eta / 3600:.1f} h" if eta >= 3600 else f"{eta / 60:.0f} min"
+        head += f" | {done_steps:,}/{total_steps:,} policy steps | ETA {eta_text}"
+    return "\n".join([head, *lines])
+
+
+def run_all(
+    specs: list[RunSpec],
+    launcher: str = "local",
+    workers: int = 1,
+    ray_address: str | None = None,
+    poll_seconds: float = 30.0,
+    print_fn=print,
+) -> list[dict]:
+    """Run every spec (skipping finished ones) with N local worker processes or as Ray tasks."""
+    pending = [s for s in specs if not (read_result(s) or {}).get("finished")]
+    done = {s.name for s in specs} - {s.name for s in pending}
+    started = time.time()
+    if launcher == "local":
+        import multiprocessing as mp
+
+        # One run per process (maxtasksperchild=1): one env per process, fresh GL state every run.
+        with mp.get_context("spawn").Pool(max(workers, 1), maxtasksperchild=1) as pool:
+            futures = {spec.name: pool.apply_async(_run_in_worker, (spec,)) for spec in pending}
+            while futures:
+                finished = [name for name, future in futures.items() if future.ready()]
+                for name in finished:
+                    futures.pop(name).get()  # re-raise a worker's error here
+                    done.add(name)
+                running = set(list(futures)[:workers])
+                print_fn(_status(specs, done, running, started, workers))
+                if futures:
+                    time.sleep(poll_seconds)
+    elif launcher == "ray":
+        try:
+            import ray
+        except ImportError as error:
+            raise ImportError("--launcher ray needs `pip install 'sb3-mwm[bench]'` (ray)") from error
+        ray.init(address=ray_address)
+        remote = ray.remote(num_gpus=1 if _wants_gpu(specs) else 0)(_run_in_worker)
+        futures = {remote.remote(spec): spec.name for spec in pending}
+        while futures:
+            ready, _ = ray.wait(list(futures), timeout=poll_seconds)
+            for ref in ready:
+                ray.get(ref)
+                done.add(futures.pop(ref))
+            print_fn(_status(specs, done, set(futures.values()), started, workers))
+    else:
+        raise ValueError(f"launcher must be 'local' or 'ray', got {launcher!r}")
+    return [read_result(spec) for spec in specs]
+
+
+def _wants_gpu(specs: list[RunSpec]) -> bool:
+    return any(spec.device.startswith("cuda") for spec in specs)
+
+
+# --- summaries ---
+def summarize(results: list[dict], out: str | os.PathLike, metric: str = "success_rates", reference=None) -> str:
+    """Write summary.csv, summary.md and curves.png; return the Markdown table."""
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    reference = load_reference() if reference is None else reference
+    ours = per_task_scores(results, metric)
+    paper = per_task_scores(reference, metric) if metric == "success_rates" else {}
+    methods = sorted(ours)
+    tasks = sorted({r["task"] for r in results})
+    header = ["task", *(f"ours_{m}" for m in methods), "paper_mwm", "paper_dreamerv2"]
+    rows = []
+    for task in tasks:
+        row = [task, *(ours[m].get(task, float("nan")) for m in methods)]
+        row += [paper.get("mwm", {}).get(task, float("nan")), paper.get("dreamerv2", {}).get(task, float("nan"))]
+        rows.append(row)
+    groups = []
+    if metric == "success_rates":
+        for budget, keys in budget_groups().items():
+            present = [k for k in keys if k in tasks]
+            if present:
+                groups.append(
+                    [f"group {_budget_label(budget)} ({len(present)} tasks)"]
+                    + [np.mean([ours[m].get(k, np.nan) for k in present]) for m in methods]
+                    + [np.mean([paper[p][k] for k in present]) for p in ("mwm", "dreamerv2")]
+                )
+    overall = ["all"] + [np.nanmean([r[1 + i] for r in rows]) for i in range(len(methods) + 2)]
+    table_rows = rows + groups + [overall]
+    with open(out / "summary.csv", "w") as handle:
+        handle.write(",".join(header) + "\n")
+        for row in table_rows:
+            handle.write(",".join([str(row[0])] + [f"{v:.4f}" for v in row[1:]]) + "\n")
+    record = results[0] if results else {}
+    lines = [
+        f"Final score: mean of each run's last {FINAL_POINTS} evaluation points, averaged over seeds "
+        f"({'success rate' if metric == 'success_rates' else 'episode return'}).",
+        f"Ours: preset {record.get('preset')}, device {record.get('device_name')}, commit {record.get('git_commit')}, "
+        f"versions {json.dumps(record.get('versions', {}))}.",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    lines += ["| " + " | ".join([str(r[0])] + [f"{v:.3f}" for v in r[1:]]) + " |" for r in table_rows]
+    markdown = "\n".join(lines) + "\n"
+    (out / "summary.md").write_text(markdown)
+    plot_curves(results, reference if metric == "success_rates" else [], out / "curves.png", metric)
+    return markdown
+
+
+def plot_curves(results: list[dict], reference: list[dict], path, metric: str = "success_rates") -> None:
+    """One panel per task: our mean curve with the seeds' spread over the paper's MWM and DreamerV2."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in results})
+    columns = min(5, len(tasks))
+    rows = int(np.ceil(len(tasks) / columns))
+    figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False)
+    styles = {"paper mwm": ("tab:blue", "--"), "paper dreamerv2": ("tab:orange", "--")}
+    for ax, task in zip(axes.flat, tasks):
+        curves = defaultdict(list)
+        for r in results:
+            if r["task"] == task and r.get(metric):
+                curves[f"ours {r['method']}"].append((r["steps"], r[metric]))
+        for r in reference:
+            if r["task"] == task:
+                curves[f"paper {r['method']}"].append((r["steps"], r[metric]))
+        for label, runs in sorted(curves.items()):
+            length = min(len(s) for s, _ in runs)
+            steps = np.asarray(runs[0][0][:length]) / 1e6
+            values = np.array([v[:length] for _, v in runs])
+            color, style = styles.get(label, ("tab:green" if "mwm" in label else "tab:red", "-"))
+            ax.plot(steps, values.mean(0), style, color=color, label=label, linewidth=1.5)
+            if len(runs) > 1:
+                ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.15)
+        ax.set_title(key_task(task) if task.startswith("metaworld_") else task, fontsize=9)
+        ax.set_xlabel("env steps (M)", fontsize=8)
+        if metric == "success_rates":
+            ax.set_ylim(-0.05, 1.05)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(tasks) :]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    figure.tight_layout()
+    figure.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4, fontsize=8)
+    figure.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(figure)

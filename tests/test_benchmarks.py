@@ -1,0 +1,122 @@
+"""The benchmark machinery: the paper's numbers from the reference file, a smoke run, resumption."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sb3_mwm.benchmarking import RunSpec, budget_groups, headline, load_reference, per_task_scores, run_one
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "metaworld50.py"
+# A minimal budget: 50-step episodes, evaluations at 300, 500, 700 and 900 env steps, 1 episode each.
+SMOKE = [
+    "--tasks", "reach", "--seeds", "0", "--preset", "tiny", "--fast-render", "--budget-scale", "0.0018",
+    "--first-eval", "300", "--eval-every", "200", "--eval-episodes", "1", "--checkpoint-every", "1", "--poll", "1",
+    "--env-kwarg", "episode_length=50", "-c", "learning_starts=100", "-c", "ae_init_updates=5",
+    "-c", "train_every=5", "-c", "batch_length=8", "-c", "batch_size=4",
+]  # fmt: skip
+
+
+def test_reference_aggregation_gives_the_papers_numbers():
+    reference = load_reference()
+    assert len(reference) == 500
+    table = headline(per_task_scores(reference))
+    assert round(100 * table["mwm"]["all"], 1) == 81.7 and round(100 * table["dreamerv2"]["all"], 1) == 67.9
+    expected = {"500K": (0.961, 0.930), "1M": (0.664, 0.470), "2M": (0.679, 0.161), "3M": (0.513, 0.355)}
+    for group, (mwm, dreamer) in expected.items():
+        assert round(table["mwm"][group], 3) == mwm and round(table["dreamerv2"][group], 3) == dreamer
+    assert [len(keys) for keys in budget_groups().values()] == [28, 11, 6, 5]
+
+
+def test_reference_only_prints_the_headline():
+    out = subprocess.run([sys.executable, str(SCRIPT), "--reference-only"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "81.7%" in out.stdout and "67.9%" in out.stdout and "0.679" in out.stdout
+
+
+def test_eval_points_follow_the_papers_schedule():
+    spec = RunSpec(env_id="MetaWorldReach-v2", task="metaworld_reach", seed=0, budget=500_000)
+    points = spec.eval_points()
+    assert len(points) == 25 and points[0] == 5_000 and points[-1] == 245_000  # 10K, 30K, ..., 490K env steps
+
+
+def _run(out, *extra, **kwargs):
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    return subprocess.Popen([sys.executable, str(SCRIPT), *SMOKE, "--out", str(out), *extra], env=env, **kwargs)
+
+
+def test_smoke_run_writes_results_summary_and_plot(tmp_path):
+    process = _run(tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output, _ = process.communicate(timeout=600)
+    assert process.returncode == 0, output
+    result = json.loads((tmp_path / "runs" / "mwm_metaworld_reach_seed0" / "result.json").read_text())
+    assert {"task", "seed", "method", "steps", "success_rates"} <= set(result)
+    assert result["task"] == "metaworld_reach" and result["method"] == "mwm" and result["finished"]
+    assert result["steps"] == [300, 500, 700, 900] and len(result["success_rates"]) == 4
+    assert result["versions"]["metaworld"] == "3.1.1" and result["preset"] == "tiny" and result["device"] == "cpu"
+    summary = (tmp_path / "summary.csv").read_text().splitlines()
+    assert summary[0] == "task,ours_mwm,paper_mwm,paper_dreamerv2" and summary[1].startswith("metaworld_reach,")
+    assert "| metaworld_reach |" in (tmp_path / "summary.md").read_text()
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
+    assert "runs done 1 / running 0 / queued 0" in output
+    # A finished run is skipped when the benchmark is started again.
+    again = _run(tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output, _ = again.communicate(timeout=300)
+    assert (
+        again.returncode == 0
+        and json.loads((tmp_path / "runs" / "mwm_metaworld_reach_seed0" / "result.json").read_text()) == result
+    )
+
+
+def test_killed_run_resumes_from_its_checkpoint(tmp_path):
+    run = tmp_path / "runs" / "mwm_metaworld_reach_seed0"
+    process = _run(tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        if (run / "result.json").exists() and (run / "checkpoint.zip").exists():
+            first = json.loads((run / "result.json").read_text())
+            if len(first["steps"]) >= 1:
+                break
+        time.sleep(0.5)
+    else:
+        pytest.fail("no checkpoint within 10 minutes")
+    os.killpg(process.pid, signal.SIGKILL)  # a killed job: the worker dies with it
+    process.wait()
+    partial = json.loads((run / "result.json").read_text())
+    assert not partial["finished"]
+    resumed = _run(tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output, _ = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, output
+    final = json.loads((run / "result.json").read_text())
+    assert final["finished"] and final["steps"] == [300, 500, 700, 900]
+    n = len(partial["steps"])
+    assert final["success_rates"][:n] == partial["success_rates"] and final["steps"][:n] == partial["steps"]
+
+
+def test_run_one_stops_and_continues(tmp_path):
+    spec = RunSpec(
+        env_id="MetaWorldReach-v2",
+        task="metaworld_reach",
+        seed=1,
+        preset="tiny",
+        out=str(tmp_path),
+        budget=500,
+        first_eval=300,
+        eval_every=200,
+        eval_episodes=1,
+        checkpoint_every=1,
+        fast_render=True,
+        env_kwargs={"episode_length": 50},
+        overrides={"learning_starts": 100, "ae_init_updates": 3, "train_every": 5, "batch_length": 8, "batch_size": 4},
+    )
+    first = run_one(spec, max_points=1)
+    assert first["steps"] == [300] and not first["finished"]
+    final = run_one(spec)
+    assert final["steps"] == [300, 500] and final["finished"]
+    assert not (spec.folder / "replay").exists() and (spec.folder / "checkpoint.zip").exists()
