@@ -132,11 +132,18 @@ class RunSpec:
     """MWMConfig fields."""
     env_kwargs: dict = dataclasses.field(default_factory=dict)
     """Extra ``gym.make`` arguments (e.g. a short ``episode_length`` for quick checks; not the paper's protocol)."""
+    label: str | None = None
+    """Method name in records and plots (default: ``algo``), e.g. an ablation variant."""
+
+    @property
+    def method(self) -> str:
+        """The record's ``method``."""
+        return self.label or self.algo
 
     @property
     def name(self) -> str:
         """Folder name of the run."""
-        return f"{self.algo}_{self.task}_seed{self.seed}"
+        return f"{self.method}_{self.task}_seed{self.seed}"
 
     @property
     def folder(self) -> pathlib.Path:
@@ -197,7 +204,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         result = {
             "task": spec.task,
             "seed": spec.seed,
-            "method": spec.algo,
+            "method": spec.method,
             "steps": [],
             "success_rates": [],
             "returns": [],

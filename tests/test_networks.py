@@ -10,8 +10,8 @@ from sb3_mwm.common.distributions import TruncatedNormal, categorical_kl, symexp
 from sb3_mwm.common.layers import count_parameters, sincos_2d
 from sb3_mwm.common.optim import ModuleOptimizer, NonFiniteLossError
 from sb3_mwm.common.rssm import RSSM
+from sb3_mwm.common.token_vit import FeatureDecoder, FeatureEncoder
 from sb3_mwm.mwm.autoencoder import MaskedAutoencoder
-from sb3_mwm.mwm.networks import FeatureDecoder, FeatureEncoder
 from sb3_mwm.mwm.policies import MWMPolicy
 from tests.helpers import ACTION_SPACE, OBS_SPACE, random_batch, tiny_config
 

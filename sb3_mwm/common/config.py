@@ -31,6 +31,10 @@ class MWMConfig:
     mlp_ratio: float = 4.0
     mask_ratio: float = 0.75
     """Fraction of conv tokens dropped per frame in the AE update (0 gives a plain autoencoder)."""
+    mask_type: str = "conv"
+    """``"conv"``: mask conv-stem feature tokens (MWM); ``"pixel"``: a patchify stem of 8x8 pixel patches (MAE)."""
+    freeze_autoencoder: bool = False
+    """Never update the autoencoder (e.g. one transferred from another task, appendix L)."""
     ae_reward_head: bool = True
     """Predict the frame's reward from the AE's reward token (appendix L)."""
     ae_reward_scale: float = 1.0
@@ -44,6 +48,8 @@ class MWMConfig:
     """AE-only updates right after random exploration."""
 
     # --- World model (SPEC §3) ---
+    wm_input: str = "all"
+    """World-model input: ``"all"`` 65 AE tokens (MWM) or ``"cls"`` the CLS token only (appendix I)."""
     wm_width: int = 128
     wm_depth: int = 2
     wm_heads: int = 4
@@ -100,6 +106,8 @@ class MWMConfig:
     # --- DreamerV2 baseline only (SPEC §9) ---
     cnn_depth: int = 48
     """Channels of DreamerV2's first conv (then x2, x4, x8)."""
+    dreamer_encoder: str = "cnn"
+    """DreamerV2's image encoder and decoder: ``"cnn"`` or ``"vit"`` (appendix I, sized by the ``ae_*`` fields)."""
 
     # --- Precision ---
     amp: str = "none"
@@ -107,6 +115,14 @@ class MWMConfig:
 
     # Extra, free-form notes kept with a saved model (e.g. the preset name).
     preset: str = field(default="metaworld")
+
+    def __post_init__(self):
+        choices = {"mask_type": ("conv", "pixel"), "wm_input": ("all", "cls"), "dreamer_encoder": ("cnn", "vit")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.mask_ratio < 1.0:
+            raise ValueError(f"mask_ratio must be in [0, 1), got {self.mask_ratio}")
 
     def replace(self, **overrides) -> MWMConfig:
         """A copy with ``overrides`` applied; unknown names are an error."""

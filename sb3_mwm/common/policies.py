@@ -79,8 +79,7 @@ class DreamerPolicy(BasePolicy):
             **common,
         )
 
-    @classmethod
-    def optimizer_names(cls) -> list[str]:
+    def optimizer_names(self) -> list[str]:
         """Attribute names of the optimisers (saved by the algorithm)."""
         return ["model_optimizer", "actor_optimizer", "critic_optimizer"]
 

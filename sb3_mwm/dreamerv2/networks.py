@@ -6,7 +6,8 @@ import torch
 from torch import nn
 
 from sb3_mwm.common.config import MWMConfig
-from sb3_mwm.common.layers import init_dense
+from sb3_mwm.common.layers import init_dense, sincos_2d
+from sb3_mwm.common.token_vit import FeatureDecoder, FeatureEncoder
 
 
 def _init_conv(layer: nn.Module) -> nn.Module:
@@ -68,3 +69,58 @@ class ConvDecoder(nn.Module):
 def scale_images(frames: torch.Tensor) -> torch.Tensor:
     """uint8 frames -> DreamerV2's ``/255 - 0.5`` scale."""
     return frames.float() / 255.0 - 0.5
+
+
+class ViTImageEncoder(nn.Module):
+    """DreamerV2-ViT (appendix I): 8x8 pixel patches -> ViT (``ae_width`` x ``ae_depth``) -> mean-pooled (B, T, E)."""
+
+    def __init__(self, config: MWMConfig):
+        super().__init__()
+        self.patch = _init_conv(nn.Conv2d(3, config.ae_width, config.patch_size, stride=config.patch_size))
+        positions, _ = sincos_2d(config.ae_width, config.grid)
+        self.tokens = FeatureEncoder(
+            config,
+            config.grid**2,
+            in_dim=config.ae_width,
+            width=config.ae_width,
+            depth=config.ae_depth,
+            heads=config.ae_heads,
+            positions=positions,
+        )
+        self.out_dim = config.ae_width
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        lead = images.shape[:-3]
+        patches = self.patch(images.reshape(-1, *images.shape[-3:])).flatten(2).transpose(1, 2)  # (B*T, P, D)
+        return self.tokens(patches.view(*lead, *patches.shape[1:]))
+
+
+class ViTImageDecoder(nn.Module):
+    """DreamerV2-ViT: the RSSM feature token + 64 mask tokens -> ViT -> 8x8x3 pixel patches; Gaussian NLL."""
+
+    def __init__(self, feature_size: int, config: MWMConfig):
+        super().__init__()
+        self.config = config
+        positions, _ = sincos_2d(config.ae_decoder_width, config.grid)
+        self.tokens = FeatureDecoder(
+            feature_size,
+            config,
+            config.grid**2,
+            width=config.ae_decoder_width,
+            depth=config.ae_decoder_depth,
+            heads=config.ae_decoder_heads,
+            out_dim=config.patch_size**2 * 3,
+            positions=positions,
+        )
+
+    def forward(self, feature: torch.Tensor) -> torch.Tensor:
+        """(..., F) -> (..., 3, 64, 64) mean images in the [-0.5, 0.5] scale."""
+        p, g = self.config.patch_size, self.config.grid
+        patches = self.tokens(feature)  # (..., P, p*p*3), row-major patches with channels last
+        lead = patches.shape[:-2]
+        x = patches.reshape(-1, g, g, p, p, 3).permute(0, 5, 1, 3, 2, 4)
+        return x.reshape(*lead, 3, g * p, g * p)
+
+    def loss(self, feature: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """(B, T) negative log-likelihoods (up to a constant) of the (B, T, C, H, W) target images."""
+        return 0.5 * ((self(feature) - target) ** 2).sum((-3, -2, -1))

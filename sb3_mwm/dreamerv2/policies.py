@@ -6,7 +6,7 @@ import torch
 
 from sb3_mwm.common.policies import DreamerPolicy
 from sb3_mwm.common.world_model import WorldModel
-from sb3_mwm.dreamerv2.networks import ConvDecoder, ConvEncoder, scale_images
+from sb3_mwm.dreamerv2.networks import ConvDecoder, ConvEncoder, ViTImageDecoder, ViTImageEncoder, scale_images
 
 
 class DreamerV2Policy(DreamerPolicy):
@@ -17,8 +17,10 @@ class DreamerV2Policy(DreamerPolicy):
 
     def build_world_model(self) -> WorldModel:
         config = self.config
-        encoder = ConvEncoder(config)
-        decoder = ConvDecoder(config.feature_size, config)
+        if config.dreamer_encoder == "vit":  # DreamerV2 with ViT (appendix I, Figure 11c)
+            encoder, decoder = ViTImageEncoder(config), ViTImageDecoder(config.feature_size, config)
+        else:
+            encoder, decoder = ConvEncoder(config), ConvDecoder(config.feature_size, config)
         return WorldModel(encoder, decoder, encoder.out_dim, self.action_dim, config)
 
     def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

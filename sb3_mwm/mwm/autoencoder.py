@@ -28,15 +28,20 @@ class MaskedAutoencoder(nn.Module):
         self.config = config
         width, grid = config.ae_width, config.grid
         self.num_patches = grid * grid
-        # Three 4x4 stride-2 convs with 'same' padding halve 64 -> 32 -> 16 -> 8, then 1x1 to the width.
-        layers: list[nn.Module] = []
-        in_channels = 3
-        for channels in config.stem_channels:
-            layers += [nn.Conv2d(in_channels, channels, 4, stride=2, padding=1), nn.ReLU()]
-            in_channels = channels
-        layers.append(nn.Conv2d(in_channels, width, 1))
-        self.stem = nn.Sequential(*layers)
-        stem_grid = config.image_size // 2 ** len(config.stem_channels)
+        if config.mask_type == "pixel":
+            # MAE's patchify stem: each 8x8 pixel patch is one token, so masking drops pixels (appendix B.1).
+            self.stem = nn.Conv2d(3, width, config.patch_size, stride=config.patch_size)
+            stem_grid = config.image_size // config.patch_size
+        else:
+            # Three 4x4 stride-2 convs with 'same' padding halve 64 -> 32 -> 16 -> 8, then 1x1 to the width.
+            layers: list[nn.Module] = []
+            in_channels = 3
+            for channels in config.stem_channels:
+                layers += [nn.Conv2d(in_channels, channels, 4, stride=2, padding=1), nn.ReLU()]
+                in_channels = channels
+            layers.append(nn.Conv2d(in_channels, width, 1))
+            self.stem = nn.Sequential(*layers)
+            stem_grid = config.image_size // 2 ** len(config.stem_channels)
         if stem_grid != grid:
             raise ValueError(
                 f"the conv stem maps {config.image_size}px frames to a {stem_grid}x{stem_grid} grid, "

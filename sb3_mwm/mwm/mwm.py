@@ -47,6 +47,8 @@ class MWM(DreamerAlgorithm):
     :param verbose: 0 silent, 1 info, 2 debug.
     :param seed: random seed.
     :param device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``...
+    :param autoencoder_from: path of a saved MWM model whose autoencoder this one starts from (frozen with
+        ``freeze_autoencoder=True``).
     :param config_overrides: any :class:`~sb3_mwm.common.config.MWMConfig` field, e.g. ``mask_ratio=0.5``.
     """
 
@@ -54,10 +56,29 @@ class MWM(DreamerAlgorithm):
     default_policy: ClassVar[str] = "MWMPolicy"
     policy: MWMPolicy
 
-    def __init__(self, policy: Any = None, env: Any = None, **kwargs: Any):
+    def __init__(self, policy: Any = None, env: Any = None, autoencoder_from: str | None = None, **kwargs: Any):
         self.ae_initialized = False
         self.n_ae_updates = 0
         super().__init__(policy, env, **kwargs)
+        if autoencoder_from is not None:
+            self.transfer_autoencoder(autoencoder_from)
+
+    def transfer_autoencoder(self, path: str) -> None:
+        """Start from the autoencoder of another saved MWM model (e.g. trained on another task, appendix L).
+
+        With ``freeze_autoencoder=True`` it is then never updated; otherwise it keeps training, and its
+        initialisation phase is skipped since it is already trained.
+        """
+        import pathlib
+
+        from stable_baselines3.common.save_util import load_from_zip_file
+
+        file = pathlib.Path(path if str(path).endswith(".zip") else f"{path}.zip")
+        if not file.exists():
+            raise FileNotFoundError(f"No saved model at {file} to take the autoencoder from")
+        _, params, _ = load_from_zip_file(file, device=self.device, print_system_info=False)
+        self.policy.transfer_autoencoder(params["policy"])
+        self.ae_initialized = True
 
     def _autoencoder_update(self, timings: dict[str, float]) -> dict[str, torch.Tensor]:
         frames, reward = self.replay_buffer.sample_frames(self.config.ae_batch_size)
@@ -67,7 +88,7 @@ class MWM(DreamerAlgorithm):
         return metrics
 
     def _before_training(self) -> None:
-        if self.ae_initialized:
+        if self.ae_initialized or self.config.freeze_autoencoder:
             return
         updates = self.config.ae_init_updates
         if self.verbose:
@@ -88,12 +109,13 @@ class MWM(DreamerAlgorithm):
 
         from sb3_mwm.common.visuals import reconstruction_grid
 
-        super().log_images()
+        if self.config.wm_input != "cls":  # a CLS-only world model predicts no patch tokens to decode
+            super().log_images()
         frames, _ = self.replay_buffer.sample_frames(8)
         grid = reconstruction_grid(self.policy.autoencoder, self._to_device({"frames": frames})["frames"]).cpu()
         self.logger.record("images/reconstruction", Image(grid, "CHW"), exclude=("stdout", "log", "json", "csv"))
 
     def _train_iteration(self, timings: dict[str, float]) -> dict[str, torch.Tensor]:
-        metrics = self._autoencoder_update(timings)
+        metrics = {} if self.config.freeze_autoencoder else self._autoencoder_update(timings)
         metrics.update(self._model_and_behavior_update(timings))
         return metrics

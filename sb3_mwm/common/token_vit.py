@@ -1,4 +1,4 @@
-"""The world model's ViT encoder and decoder over autoencoder tokens (SPEC §3, appendix E.2)."""
+"""ViTs over tokens: MWM's world-model encoder/decoder of AE tokens (SPEC §3, appendix E.2), reused by DreamerV2-ViT."""
 
 from __future__ import annotations
 
@@ -18,14 +18,30 @@ def _token_positions(width: int, grid: int) -> torch.Tensor:
 
 
 class FeatureEncoder(nn.Module):
-    """Linear 256 -> 128, sin-cos positions, 2 ViT blocks, mean-pooled: (B, T, N, D) -> (B, T, E)."""
+    """Linear 256 -> 128, sin-cos positions, 2 ViT blocks, mean-pooled: (B, T, N, D) -> (B, T, E).
 
-    def __init__(self, config: MWMConfig):
+    ``in_dim``, ``width``, ``depth``, ``heads`` and ``positions`` default to the world model's (``wm_*``).
+    """
+
+    def __init__(
+        self,
+        config: MWMConfig,
+        tokens: int | None = None,
+        *,
+        in_dim: int | None = None,
+        width: int | None = None,
+        depth: int | None = None,
+        heads: int | None = None,
+        positions: torch.Tensor | None = None,
+    ):
         super().__init__()
-        self.embed = init_dense(nn.Linear(config.ae_width, config.wm_width))
-        self.register_buffer("pos", _token_positions(config.wm_width, config.grid), persistent=False)
-        self.vit = ViT(config.wm_width, config.wm_depth, config.wm_heads, config.mlp_ratio)
-        self.out_dim = config.wm_width
+        tokens = 1 + config.grid**2 if tokens is None else tokens
+        width = width or config.wm_width
+        self.embed = init_dense(nn.Linear(in_dim or config.ae_width, width))
+        positions = _token_positions(width, config.grid)[:tokens] if positions is None else positions
+        self.register_buffer("pos", positions, persistent=False)
+        self.vit = ViT(width, depth or config.wm_depth, heads or config.wm_heads, config.mlp_ratio)
+        self.out_dim = width
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         lead = tokens.shape[:-2]
@@ -40,17 +56,28 @@ class FeatureDecoder(nn.Module):
     ``MSEDist(..., 1, "sum")``).
     """
 
-    def __init__(self, feature_size: int, config: MWMConfig, tokens: int | None = None):
+    def __init__(
+        self,
+        feature_size: int,
+        config: MWMConfig,
+        tokens: int | None = None,
+        *,
+        width: int | None = None,
+        depth: int | None = None,
+        heads: int | None = None,
+        out_dim: int | None = None,
+        positions: torch.Tensor | None = None,
+    ):
         super().__init__()
-        width = config.wm_width
+        width = width or config.wm_width
         self.tokens = 1 + config.grid**2 if tokens is None else tokens
         self.feature_in = init_dense(nn.Linear(feature_size, width))
         self.mask_token = nn.Parameter(torch.randn(1, 1, width) * 0.02)
-        positions = _token_positions(width, config.grid)[: self.tokens]
+        positions = _token_positions(width, config.grid)[: self.tokens] if positions is None else positions
         # Slot 0 (the feature token) has a zero position.
         self.register_buffer("pos", torch.cat([torch.zeros(1, width), positions]), persistent=False)
-        self.vit = ViT(width, config.wm_decoder_depth, config.wm_decoder_heads, config.mlp_ratio)
-        self.out = init_dense(nn.Linear(width, config.ae_width))
+        self.vit = ViT(width, depth or config.wm_decoder_depth, heads or config.wm_decoder_heads, config.mlp_ratio)
+        self.out = init_dense(nn.Linear(width, out_dim or config.ae_width))
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
         """(..., F) -> (..., N, D) predicted tokens."""

@@ -1,0 +1,96 @@
+"""The paper's ablations and variants on a few tasks, through the same machinery as metaworld50.py.
+
+    python benchmarks/ablations.py --variants mwm mwm-cls mwm-pixel-mask --tasks drawer-open push --device cuda
+    python benchmarks/ablations.py --variants mwm mwm-frozen-transfer --autoencoder-from push_model.zip \\
+        --tasks pick-place push-back drawer-open
+
+Variants (paper figure): mwm (the default), mwm-pixel-mask (MAE pixel-patch masking, Fig. 8),
+mwm-plain-ae (mask ratio 0), mwm-mask-0.5, mwm-cls (CLS-only world-model input, Fig. 11a),
+mwm-ae-small / mwm-ae-large (AE depth, Fig. 11b), mwm-no-ae-reward (Fig. 16), mwm-frozen-transfer and
+mwm-transfer (AE from another task's model, frozen or trained on, Fig. 15), dreamerv2, dreamerv2-vit
+(Fig. 11c). Writes per-run results, summary.csv / summary.md and one curves.png with every variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from sb3_mwm.benchmarking import RunSpec, run_all, summarize
+from sb3_mwm.common.config import parse_overrides
+from sb3_mwm.envs import METAWORLD_BUDGETS, metaworld_env_id
+
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "mwm": ("mwm", {}),
+    "mwm-pixel-mask": ("mwm", {"mask_type": "pixel"}),
+    "mwm-plain-ae": ("mwm", {"mask_ratio": 0.0}),
+    "mwm-mask-0.5": ("mwm", {"mask_ratio": 0.5}),
+    "mwm-cls": ("mwm", {"wm_input": "cls"}),
+    "mwm-ae-small": ("mwm", {"ae_depth": 2, "ae_decoder_depth": 2}),
+    "mwm-ae-large": ("mwm", {"ae_depth": 8, "ae_decoder_depth": 4}),
+    "mwm-no-ae-reward": ("mwm", {"ae_reward_head": False}),
+    "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
+    "mwm-transfer": ("mwm", {}),
+    "dreamerv2": ("dreamerv2", {}),
+    "dreamerv2-vit": ("dreamerv2", {"dreamer_encoder": "vit"}),
+}
+TRANSFER = {"mwm-frozen-transfer", "mwm-transfer"}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", nargs="+", default=["mwm", "mwm-cls", "mwm-pixel-mask"], choices=list(VARIANTS))
+    parser.add_argument("--tasks", nargs="+", default=["drawer-open", "push", "pick-place"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--budget-scale", type=float, default=1.0)
+    parser.add_argument("--preset", default="metaworld")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--out", default="benchmarks/out/ablations")
+    parser.add_argument("--launcher", choices=["local", "ray"], default="local")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--ray-address", default=None)
+    parser.add_argument("--autoencoder-from", default=None, help="saved MWM model for the transfer variants")
+    parser.add_argument("--eval-every", type=int, default=20_000)
+    parser.add_argument("--first-eval", type=int, default=10_000)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--fast-render", action="store_true")
+    parser.add_argument("--config", "-c", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--poll", type=float, default=30.0)
+    args = parser.parse_args(argv)
+    if TRANSFER & set(args.variants) and not args.autoencoder_from:
+        parser.error("the transfer variants need --autoencoder-from MODEL.zip")
+    specs = []
+    for variant in args.variants:
+        algo, overrides = VARIANTS[variant]
+        overrides = {**overrides, **parse_overrides(args.config)}
+        if variant in TRANSFER:
+            overrides["autoencoder_from"] = args.autoencoder_from
+        for task in args.tasks:
+            budget = max(int(METAWORLD_BUDGETS[task] * args.budget_scale), args.first_eval)
+            for seed in args.seeds:
+                specs.append(
+                    RunSpec(
+                        env_id=metaworld_env_id(task),
+                        task="metaworld_" + task.replace("-", "_"),
+                        seed=seed,
+                        algo=algo,
+                        label=variant,
+                        budget=budget,
+                        preset=args.preset,
+                        device=args.device,
+                        out=args.out,
+                        eval_every=args.eval_every,
+                        first_eval=args.first_eval,
+                        eval_episodes=args.eval_episodes,
+                        fast_render=args.fast_render,
+                        overrides=overrides,
+                        env_kwargs=parse_overrides(args.env_kwarg),
+                    )
+                )
+    print(f"{len(specs)} runs: variants {args.variants} x tasks {args.tasks} x seeds {args.seeds}")
+    results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
+    print(summarize([r for r in results if r], args.out))
+
+
+if __name__ == "__main__":
+    main()
