@@ -111,7 +111,9 @@ class MWMConfig:
 
     # --- Precision ---
     amp: str = "none"
-    """Autocast dtype for the updates: ``"none"``, ``"bf16"`` or ``"fp16"`` (CUDA, with a GradScaler)."""
+    """Autocast dtype for the updates: ``"none"`` (fp32) or ``"bf16"``."""
+    compile: bool = False
+    """``torch.compile`` the networks in place (falls back to eager where compilation fails)."""
 
     # Extra, free-form notes kept with a saved model (e.g. the preset name).
     preset: str = field(default="metaworld")

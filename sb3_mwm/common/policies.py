@@ -55,6 +55,28 @@ class DreamerPolicy(BasePolicy):
         self.world_model = self.build_world_model()
         self.actor_critic = ActorCritic(self.world_model.rssm.feature_size, self.action_dim, self.config)
         self.build_optimizers()
+        if self.config.compile:
+            self.compile_networks()
+
+    def compile_networks(self) -> None:
+        """``torch.compile`` every network in place (state-dict keys unchanged, so saving is unaffected).
+
+        Compilation happens lazily at the first call; a module that fails to compile runs eagerly.
+        """
+        import torch._dynamo
+
+        from sb3_mwm.common.layers import MLP, ViT
+        from sb3_mwm.common.rssm import LayerNormGRUCell
+
+        torch._dynamo.config.suppress_errors = True  # fall back to eager instead of failing the update
+        hot = (ViT, MLP, LayerNormGRUCell, *self.compiled_module_types())
+        for module in self.modules():
+            if isinstance(module, hot):
+                module.compile(dynamic=False)
+
+    def compiled_module_types(self) -> tuple[type, ...]:
+        """Further module types that :meth:`compile_networks` compiles (subclasses add their stems)."""
+        return ()
 
     # --- construction (subclasses extend) ---
     def build_world_model(self) -> WorldModel:

@@ -23,6 +23,9 @@ class DreamerV2Policy(DreamerPolicy):
             encoder, decoder = ConvEncoder(config), ConvDecoder(config.feature_size, config)
         return WorldModel(encoder, decoder, encoder.out_dim, self.action_dim, config)
 
+    def compiled_module_types(self) -> tuple[type, ...]:
+        return (ConvEncoder, ConvDecoder)
+
     def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         images = scale_images(frames)  # (B, T, C, H, W); the decoder reconstructs the same pixels
         return images, images

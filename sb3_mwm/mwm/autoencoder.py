@@ -105,13 +105,13 @@ class MaskedAutoencoder(nn.Module):
         batch, dim = x.shape[0], x.shape[-1]
         if ids_keep is not None:
             # Every dropped position gets the learned mask token; kept tokens go back to their slots.
-            full = self.mask_token.expand(batch, self.num_patches, dim).clone()
+            full = self.mask_token.to(x.dtype).expand(batch, self.num_patches, dim).clone()  # x is bf16 under amp
             full = full.scatter(1, ids_keep.unsqueeze(-1).expand(-1, -1, dim), x[:, 1:])
             x = torch.cat([x[:, :1], full], 1)
         x = x + self.decoder_pos
         if self.reward_head is not None:
             # The reward token is the same mask token, told apart by its corner position.
-            x = torch.cat([x, (self.mask_token + self.reward_pos).expand(batch, 1, dim)], 1)
+            x = torch.cat([x, (self.mask_token + self.reward_pos).to(x.dtype).expand(batch, 1, dim)], 1)
         x = self.decoder(x)
         pixels = self.pixel_head(x[:, 1 : 1 + self.num_patches])
         reward = self.reward_head(x[:, -1]).squeeze(-1) if self.reward_head is not None else None

@@ -1,0 +1,48 @@
+"""bf16 autocast and torch.compile compute the same losses as eager fp32 (within their precision)."""
+
+import pytest
+import torch
+
+from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
+from sb3_mwm.dreamerv2.policies import DreamerV2Policy
+from sb3_mwm.mwm.policies import MWMPolicy
+from tests.helpers import ACTION_SPACE, OBS_SPACE, random_batch, tiny_config
+
+
+def _losses(policy_class, overrides, **options):
+    torch.manual_seed(0)
+    policy = policy_class(OBS_SPACE, ACTION_SPACE, config=tiny_config(**overrides, **options))
+    batch = random_batch(batch=2, length=6)
+    out = {}
+    if hasattr(policy, "autoencoder"):
+        torch.manual_seed(1)  # the same masks in every configuration
+        out.update(policy.autoencoder_update(batch["observation"].flatten(0, 1), batch["reward"].flatten()))
+    torch.manual_seed(2)  # the same latent samples
+    post, metrics = policy.world_model_update(batch)
+    out.update(metrics)
+    torch.manual_seed(3)
+    out.update(policy.behavior_update(post))
+    return out
+
+
+@pytest.mark.parametrize(
+    "policy_class, overrides", [(MWMPolicy, {}), (DreamerV2Policy, DREAMERV2_OVERRIDES)], ids=["mwm", "dreamerv2"]
+)
+def test_bf16_matches_fp32(policy_class, overrides):
+    fp32 = _losses(policy_class, overrides)
+    bf16 = _losses(policy_class, overrides, amp="bf16")
+    for key in ("ae_loss", "model_loss", "reconstruction_loss", "reward_loss", "kl"):
+        if key in fp32:
+            # bf16 keeps 8 bits of mantissa: a few percent on a sum of thousands of terms.
+            assert bf16[key].item() == pytest.approx(fp32[key].item(), rel=0.05, abs=1e-3), key
+    for key in ("critic_loss", "critic_value", "imagined_return"):
+        # Imagination samples categorical latents for 10 steps: bf16 shifts their probabilities enough to
+        # flip some samples, so the behaviour losses agree more loosely.
+        assert bf16[key].item() == pytest.approx(fp32[key].item(), rel=0.2, abs=1e-2), key
+
+
+def test_compiled_matches_eager():
+    eager = _losses(MWMPolicy, {})
+    compiled = _losses(MWMPolicy, {}, compile=True)
+    for key in ("ae_loss", "model_loss", "kl", "actor_loss", "critic_loss"):
+        assert compiled[key].item() == pytest.approx(eager[key].item(), rel=1e-3, abs=1e-5), key
