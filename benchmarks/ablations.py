@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_mwm.benchmarking import RunSpec, run_all, summarize
+from sb3_mwm.benchmarking import metaworld_specs, run_all, summarize
 from sb3_mwm.common.config import parse_overrides
-from sb3_mwm.envs import METAWORLD_BUDGETS, metaworld_env_id
 
 VARIANTS: dict[str, tuple[str, dict]] = {
     "mwm": ("mwm", {}),
@@ -65,28 +64,25 @@ def main(argv=None) -> None:
         overrides = {**overrides, **parse_overrides(args.config)}
         if variant in TRANSFER:
             overrides["autoencoder_from"] = args.autoencoder_from
-        for task in args.tasks:
-            budget = max(int(METAWORLD_BUDGETS[task] * args.budget_scale), args.first_eval)
-            for seed in args.seeds:
-                specs.append(
-                    RunSpec(
-                        env_id=metaworld_env_id(task),
-                        task="metaworld_" + task.replace("-", "_"),
-                        seed=seed,
-                        algo=algo,
-                        label=variant,
-                        budget=budget,
-                        preset=args.preset,
-                        device=args.device,
-                        out=args.out,
-                        eval_every=args.eval_every,
-                        first_eval=args.first_eval,
-                        eval_episodes=args.eval_episodes,
-                        fast_render=args.fast_render,
-                        overrides=overrides,
-                        env_kwargs=parse_overrides(args.env_kwarg),
-                    )
-                )
+        try:
+            specs += metaworld_specs(
+                args.tasks,
+                args.seeds,
+                args.budget_scale,
+                algo=algo,
+                label=variant,
+                preset=args.preset,
+                device=args.device,
+                out=args.out,
+                eval_every=args.eval_every,
+                first_eval=args.first_eval,
+                eval_episodes=args.eval_episodes,
+                fast_render=args.fast_render,
+                overrides=overrides,
+                env_kwargs=parse_overrides(args.env_kwarg),
+            )
+        except ValueError as error:
+            raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs: variants {args.variants} x tasks {args.tasks} x seeds {args.seeds}")
     results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
     print(summarize([r for r in results if r], args.out))

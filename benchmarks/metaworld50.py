@@ -15,9 +15,17 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_mwm.benchmarking import RunSpec, budget_groups, headline, load_reference, per_task_scores, run_all, summarize
+from sb3_mwm.benchmarking import (
+    budget_groups,
+    headline,
+    load_reference,
+    metaworld_specs,
+    per_task_scores,
+    run_all,
+    summarize,
+)
 from sb3_mwm.common.config import parse_overrides
-from sb3_mwm.envs import METAWORLD_BUDGETS, METAWORLD_TASKS, metaworld_env_id
+from sb3_mwm.envs import METAWORLD_TASKS
 
 
 def parse_args(argv=None):
@@ -70,33 +78,26 @@ def main(argv=None) -> None:
     if args.reference_only:
         print_reference()
         return
-    unknown = sorted(set(args.tasks) - set(METAWORLD_BUDGETS))
-    if unknown:
-        raise SystemExit(f"Unknown Meta-World task(s) {unknown}; known: {', '.join(METAWORLD_TASKS)}")
-    specs = []
-    for task in args.tasks:
-        budget = max(int(METAWORLD_BUDGETS[task] * args.budget_scale), args.first_eval)
-        for seed in args.seeds:
-            specs.append(
-                RunSpec(
-                    env_id=metaworld_env_id(task),
-                    task="metaworld_" + task.replace("-", "_"),
-                    seed=seed,
-                    algo=args.algo,
-                    budget=budget,
-                    preset=args.preset,
-                    device=args.device,
-                    out=args.out,
-                    eval_every=args.eval_every,
-                    first_eval=args.first_eval,
-                    eval_episodes=args.eval_episodes,
-                    checkpoint_every=args.checkpoint_every,
-                    fast_render=args.fast_render,
-                    threads=args.threads,
-                    overrides=parse_overrides(args.config),
-                    env_kwargs=parse_overrides(args.env_kwarg),
-                )
-            )
+    try:
+        specs = metaworld_specs(
+            args.tasks,
+            args.seeds,
+            args.budget_scale,
+            algo=args.algo,
+            preset=args.preset,
+            device=args.device,
+            out=args.out,
+            eval_every=args.eval_every,
+            first_eval=args.first_eval,
+            eval_episodes=args.eval_episodes,
+            checkpoint_every=args.checkpoint_every,
+            fast_render=args.fast_render,
+            threads=args.threads,
+            overrides=parse_overrides(args.config),
+            env_kwargs=parse_overrides(args.env_kwarg),
+        )
+    except ValueError as error:
+        raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs ({len(args.tasks)} tasks x {len(args.seeds)} seeds), {args.algo}, preset {args.preset}")
     results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
     print(summarize([r for r in results if r], args.out))

@@ -156,6 +156,30 @@ class RunSpec:
         return [step // self.action_repeat for step in env_steps]
 
 
+def metaworld_specs(tasks: list[str], seeds: list[int], budget_scale: float = 1.0, **common) -> list[RunSpec]:
+    """Run specs for Meta-World ``tasks`` x ``seeds`` at the paper's budgets times ``budget_scale``.
+
+    ``common`` holds the other :class:`RunSpec` fields; unknown task names are an error.
+    """
+    from sb3_mwm.envs import METAWORLD_BUDGETS, METAWORLD_TASKS, metaworld_env_id
+
+    unknown = sorted(set(tasks) - set(METAWORLD_BUDGETS))
+    if unknown:
+        raise ValueError(f"Unknown Meta-World task(s) {unknown}; known: {', '.join(METAWORLD_TASKS)}")
+    first_eval = common.get("first_eval", RunSpec.first_eval)
+    return [
+        RunSpec(
+            env_id=metaworld_env_id(task),
+            task=task_key(task),
+            seed=seed,
+            budget=max(int(METAWORLD_BUDGETS[task] * budget_scale), first_eval),
+            **common,
+        )
+        for task in tasks
+        for seed in seeds
+    ]
+
+
 def _write_json(path: pathlib.Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, indent=1))

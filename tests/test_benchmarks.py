@@ -120,3 +120,19 @@ def test_run_one_stops_and_continues(tmp_path):
     final = run_one(spec)
     assert final["steps"] == [300, 500] and final["finished"]
     assert not (spec.folder / "replay").exists() and (spec.folder / "checkpoint.zip").exists()
+
+
+def test_metaworld_specs_use_the_papers_budgets():
+    from sb3_mwm.benchmarking import metaworld_specs
+
+    specs = metaworld_specs(["push", "reach"], [0, 1], algo="dreamerv2", first_eval=10_000)
+    assert [(s.task, s.seed, s.budget) for s in specs] == [
+        ("metaworld_push", 0, 2_000_000),
+        ("metaworld_push", 1, 2_000_000),
+        ("metaworld_reach", 0, 500_000),
+        ("metaworld_reach", 1, 500_000),
+    ]
+    assert specs[0].env_id == "MetaWorldPush-v2" and specs[0].name == "dreamerv2_metaworld_push_seed0"
+    assert metaworld_specs(["reach"], [0], budget_scale=0.01)[0].budget == 10_000  # never below the first eval
+    with pytest.raises(ValueError, match="Unknown Meta-World task"):
+        metaworld_specs(["pusj"], [0])
