@@ -8,7 +8,6 @@ import time
 from collections import defaultdict
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
@@ -397,10 +396,3 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
         """Actions (and the next RSSM state) for observations; see ``DreamerPolicy.predict``."""
         return self.policy.predict(observation, state, episode_start, deterministic)
-
-
-def make_env_for(model_env_id: str, **kwargs) -> gym.Env:
-    """``gym.make`` with our ids registered (used by the CLI and benchmarks)."""
-    import sb3_mwm  # noqa: F401
-
-    return gym.make(model_env_id, **kwargs)

@@ -19,12 +19,6 @@ from sb3_mwm.common.world_model import WorldModel
 RecurrentState = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
-def image_shape(observation_space: spaces.Space, image_key: str | None) -> tuple[int, ...]:
-    """The (C, H, W) or (H, W, C) shape of the image in ``observation_space``."""
-    space = observation_space[image_key] if image_key is not None else observation_space
-    return tuple(space.shape)
-
-
 class DreamerPolicy(BasePolicy):
     """Holds the world model, actor, critic and target critic, and their optimisers.
 
