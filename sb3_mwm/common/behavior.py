@@ -92,6 +92,7 @@ class ActorCritic(nn.Module):
     def __init__(self, feature: int, action_dim: int, config: MWMConfig):
         super().__init__()
         self.config = config
+        self.action_dim = action_dim
         self.actor = Actor(feature, action_dim, config)
         self.critic = Critic(feature, config)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
@@ -106,7 +107,7 @@ class ActorCritic(nn.Module):
         """
         state = start
         features = [world_model.rssm.feature(state)]
-        actions = [torch.zeros_like(self.actor(features[0].detach()).loc)]
+        actions = [features[0].new_zeros(features[0].shape[0], self.action_dim)]
         entropies = []
         for _ in range(horizon):
             policy = self.actor(features[-1].detach())  # the policy sees sg(features): eq. 12
@@ -136,7 +137,7 @@ class ActorCritic(nn.Module):
         lambda-returns back to the actions (``actor_grad: dynamics``).
         """
         config = self.config
-        with frozen(world_model, self.critic):
+        with frozen(world_model):  # the target critic never requires grad; the critic is not in this graph
             seq = self.imagine(world_model, start, config.horizon)
             feature = seq["feature"]  # (H+1, N, F)
             reward = self.reward_normalizer(world_model.reward(feature))  # (H+1, N)
