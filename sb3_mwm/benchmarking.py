@@ -289,7 +289,7 @@ def _run_in_worker(spec: RunSpec) -> dict:
     return run_one(spec)
 
 
-def _status(specs: list[RunSpec], done: set[str], running: set[str], started: float, workers: int) -> str:
+def _status(specs: list[RunSpec], done: set[str], running: set[str], started: float) -> str:
     total_steps = done_steps = 0
     lines = []
     for spec in specs:
@@ -335,7 +335,7 @@ def run_all(
                     futures.pop(name).get()  # re-raise a worker's error here
                     done.add(name)
                 running = set(list(futures)[:workers])
-                print_fn(_status(specs, done, running, started, workers))
+                print_fn(_status(specs, done, running, started))
                 if futures:
                     time.sleep(poll_seconds)
     elif launcher == "ray":
@@ -351,7 +351,7 @@ def run_all(
             for ref in ready:
                 ray.get(ref)
                 done.add(futures.pop(ref))
-            print_fn(_status(specs, done, set(futures.values()), started, workers))
+            print_fn(_status(specs, done, set(futures.values()), started))
     else:
         raise ValueError(f"launcher must be 'local' or 'ray', got {launcher!r}")
     return [read_result(spec) for spec in specs]

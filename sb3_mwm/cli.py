@@ -114,9 +114,7 @@ def cmd_eval(args) -> None:
 
 
 def cmd_video(args) -> None:
-    import torch
-
-    from sb3_mwm.common.visuals import episode_batch, prediction_video, reconstruction_grid, rollout, write_video
+    from sb3_mwm.common.visuals import episode_batch, rollout, write_video
 
     size = (args.size, args.size)
     env = _make_env(
@@ -138,7 +136,7 @@ def cmd_video(args) -> None:
         if args.predictions:
             frames = np.concatenate([frames, predicted], axis=2)  # rollout | open-loop prediction
         if args.figures:
-            _write_figures(model, episodes[0], pathlib.Path(args.figures), reconstruction_grid, prediction_video, torch)
+            _write_figures(model, episodes[0], pathlib.Path(args.figures))
     out = pathlib.Path(args.out)
     if out.parent and not out.parent.exists():
         out.parent.mkdir(parents=True)
@@ -147,11 +145,12 @@ def cmd_video(args) -> None:
     env.close()
 
 
-def _write_figures(model, episode, folder, reconstruction_grid, prediction_video, torch) -> None:
+def _write_figures(model, episode, folder) -> None:
     """README pictures: the AE's reconstruction grid and an open-loop prediction strip."""
     import imageio
+    import torch
 
-    from sb3_mwm.common.visuals import episode_batch, to_uint8_hwc
+    from sb3_mwm.common.visuals import episode_batch, prediction_video, reconstruction_grid, to_uint8_hwc
 
     folder.mkdir(parents=True, exist_ok=True)
     batch = episode_batch(model, episode)
