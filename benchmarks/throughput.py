@@ -1,7 +1,8 @@
 """Training throughput of MWM and DreamerV2 side by side, against the device's matmul ceiling.
 
     python benchmarks/throughput.py --algos mwm dreamerv2 --preset metaworld --iterations 3 --device cpu \\
-        [--amp none|bf16] [--compile] --json benchmarks/results/throughput_cpu_fp32.json
+        [--amp none|bf16|fp16] [--compile [--compile-mode reduce-overhead]] [--no-tune-malloc] \\
+        --json benchmarks/results/throughput_cpu_fp32.json
 
 Builds both agents on the same device through the real training path (the algorithm's
 ``_train_iteration``: replay sampling, one transfer per batch, the AE / world-model / actor-critic
@@ -82,7 +83,9 @@ def _sync(device: torch.device) -> None:
 def measure(algo: str, args) -> dict:
     """Timings, FLOPs and memory of one algorithm's training iteration."""
     algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[algo]
-    overrides = {"amp": args.amp, "compile": args.compile} if args.compile else {"amp": args.amp}
+    overrides = {"amp": args.amp}
+    if args.compile:
+        overrides.update(compile=True, compile_mode=args.compile_mode)
     model = algorithm(
         SyntheticPixels(),
         preset=args.preset,
@@ -90,6 +93,7 @@ def measure(algo: str, args) -> dict:
         replay_storage="memory",
         buffer_size=args.episodes * (args.episode_length + 1),
         log_update_time=True,
+        tune_malloc=not args.no_tune_malloc,
         **overrides,
     )
     model.policy.set_training_mode(True)
@@ -105,6 +109,7 @@ def measure(algo: str, args) -> dict:
     start = time.perf_counter()
     for _ in range(args.iterations):
         model._train_iteration(timings)
+        model.policy.check_finite()  # as ``train`` does once per call: the updates' only sync
     _sync(device)
     iteration_ms = 1000 * (time.perf_counter() - start) / args.iterations
     with FlopCounterMode(display=False) as counter:
@@ -114,7 +119,7 @@ def measure(algo: str, args) -> dict:
         peak_mb = torch.cuda.max_memory_allocated(device) / 2**20
     else:
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the process so far
-    dtype = torch.bfloat16 if args.amp == "bf16" else torch.float32
+    dtype = {"none": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[args.amp]
     ceiling = matmul_gflops(device, dtype)
     return {
         "iteration_ms": iteration_ms,
@@ -137,8 +142,12 @@ def main(argv=None) -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--amp", choices=["none", "bf16"], default="none")
+    parser.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none", help="fp16: CUDA only")
     parser.add_argument("--compile", action="store_true", help="torch.compile the update's modules")
+    parser.add_argument("--compile-mode", default="default", help="e.g. reduce-overhead (CUDA graphs)")
+    parser.add_argument(
+        "--no-tune-malloc", action="store_true", help="leave glibc's malloc as it is (the 'before' measurement)"
+    )
     parser.add_argument("--episodes", type=int, default=4, help="synthetic episodes in the replay")
     parser.add_argument("--episode-length", type=int, default=250)
     parser.add_argument("--json", default=None)
@@ -152,6 +161,8 @@ def main(argv=None) -> None:
         "preset": args.preset,
         "amp": args.amp,
         "compile": args.compile,
+        "compile_mode": args.compile_mode if args.compile else None,
+        "tune_malloc": not args.no_tune_malloc,
         "iterations": args.iterations,
         **environment_record(args.device, args.preset),
     }

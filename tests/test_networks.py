@@ -8,7 +8,7 @@ from sb3_mwm.common.behavior import Actor, lambda_return
 from sb3_mwm.common.config import PRESETS, MWMConfig, get_config
 from sb3_mwm.common.distributions import TruncatedNormal, categorical_kl, symexp, symlog
 from sb3_mwm.common.layers import count_parameters, sincos_2d
-from sb3_mwm.common.optim import ModuleOptimizer, NonFiniteLossError
+from sb3_mwm.common.optim import ModuleOptimizer, NonFiniteLossError, raise_if_not_finite
 from sb3_mwm.common.rssm import RSSM
 from sb3_mwm.common.token_vit import FeatureDecoder, FeatureEncoder
 from sb3_mwm.mwm.autoencoder import MaskedAutoencoder
@@ -263,8 +263,47 @@ def test_optimiser_warmup_weight_decay_and_nan_error():
         big.weight.fill_(100.0)
     ModuleOptimizer("m", [big], lr=1e-9, weight_decay=0.5).step(big(torch.zeros(1, 2)).sum() + 0 * big.weight.sum())
     assert big.weight.detach().allclose(torch.full((2, 2), 50.0))
-    with pytest.raises(NonFiniteLossError, match="critic loss is nan at critic update 1"):
-        ModuleOptimizer("critic", [layer], lr=1e-3).step(layer(torch.full((1, 3), float("nan"))).sum())
+    # A NaN loss is skipped on the device (weights, Adam moments and decay untouched) and reported at the check.
+    critic = ModuleOptimizer("critic", [layer], lr=1e-3, weight_decay=0.1)
+    critic.step(layer(torch.ones(1, 3)).sum())
+    before = [p.detach().clone() for p in layer.parameters()]
+    moments = [s["exp_avg"].clone() for s in critic.optimizer.state.values()]
+    critic.step(layer(torch.full((1, 3), float("nan"))).sum())
+    assert all(torch.equal(a, b) for a, b in zip(before, layer.parameters()))
+    assert all(torch.equal(a, s["exp_avg"]) for a, s in zip(moments, critic.optimizer.state.values()))
+    with pytest.raises(NonFiniteLossError, match="critic loss is nan at critic update 2"):
+        critic.raise_if_not_finite()
+    critic.raise_if_not_finite()  # the flags were consumed
+    critic.step(layer(torch.ones(1, 3)).sum())  # and training can go on
+    assert not all(torch.equal(a, b) for a, b in zip(before, layer.parameters()))
+
+
+def test_finite_check_reports_the_earliest_bad_update_across_optimisers():
+    first, second = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)
+    model = ModuleOptimizer("model", [first], lr=1e-3)
+    actor = ModuleOptimizer("actor", [second], lr=1e-3)
+    nan = torch.full((1, 2), float("nan"))
+    model.step(first(torch.ones(1, 2)).sum())
+    actor.step(second(nan).sum())  # actor update 1 goes bad first
+    model.step(first(nan).sum())
+    with pytest.raises(NonFiniteLossError, match="actor loss is nan at actor update 1"):
+        raise_if_not_finite([model, actor])
+
+
+def test_optimiser_step_does_not_synchronise(monkeypatch):
+    """No ``Tensor.item`` / ``bool`` / ``tolist`` during a step: those would wait for a GPU."""
+    layer = torch.nn.Linear(3, 3)
+    optimizer = ModuleOptimizer("model", [layer], lr=1e-3, weight_decay=1e-2)
+    assert optimizer.optimizer.defaults["fused"]
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("host sync inside ModuleOptimizer.step")
+
+    with monkeypatch.context() as patch:
+        for name in ("item", "__bool__", "tolist", "__float__", "__int__"):
+            patch.setattr(torch.Tensor, name, forbidden)
+        optimizer.step(layer(torch.ones(2, 3)).square().sum())
+    optimizer.raise_if_not_finite()
 
 
 def test_autoencoder_learns_a_fixed_batch():

@@ -1,4 +1,4 @@
-"""bf16 autocast and torch.compile compute the same losses as eager fp32 (within their precision)."""
+"""bf16 / fp16 autocast and torch.compile compute the same losses as eager fp32 (within their precision)."""
 
 import pytest
 import torch
@@ -7,6 +7,10 @@ from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 from sb3_mwm.mwm.policies import MWMPolicy
 from tests.helpers import ACTION_SPACE, OBS_SPACE, random_batch, tiny_config
+
+
+def policy_losses_finite(metrics):
+    return all(bool(torch.isfinite(value).all()) for key, value in metrics.items() if key.endswith("_loss"))
 
 
 def _losses(policy_class, overrides, **options):
@@ -28,13 +32,21 @@ def _losses(policy_class, overrides, **options):
 @pytest.mark.parametrize(
     "policy_class, overrides", [(MWMPolicy, {}), (DreamerV2Policy, DREAMERV2_OVERRIDES)], ids=["mwm", "dreamerv2"]
 )
-def test_bf16_matches_fp32(policy_class, overrides):
+@pytest.mark.parametrize("amp", ["bf16", "fp16"])
+def test_mixed_precision_matches_fp32(policy_class, overrides, amp):
+    # fp16 is meant for CUDA (the algorithm refuses it elsewhere); the policy's path, GradScaler
+    # included, runs the same on CPU, which is what this checks.
     fp32 = _losses(policy_class, overrides)
-    bf16 = _losses(policy_class, overrides, amp="bf16")
+    bf16 = _losses(policy_class, overrides, amp=amp)
     for key in ("ae_loss", "model_loss", "reconstruction_loss", "reward_loss", "kl"):
         if key in fp32:
             # bf16 keeps 8 bits of mantissa: a few percent on a sum of thousands of terms.
             assert bf16[key].item() == pytest.approx(fp32[key].item(), rel=0.05, abs=1e-3), key
+    if amp == "fp16":
+        # The GradScaler's first steps start at scale 2**16 and may overflow and be skipped (that is its
+        # job), so the world model the actor-critic imagines with differs from fp32's after one update.
+        assert policy_losses_finite(bf16)
+        return
     for key in ("critic_loss", "critic_value", "imagined_return"):
         # Imagination samples categorical latents for 10 steps: bf16 shifts their probabilities enough to
         # flip some samples, so the behaviour losses agree more loosely.
@@ -46,3 +58,18 @@ def test_compiled_matches_eager():
     compiled = _losses(MWMPolicy, {}, compile=True)
     for key in ("ae_loss", "model_loss", "kl", "actor_loss", "critic_loss"):
         assert compiled[key].item() == pytest.approx(eager[key].item(), rel=1e-3, abs=1e-5), key
+
+
+def test_fp16_scales_the_losses_and_needs_cuda():
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(amp="fp16"))
+    batch = random_batch(batch=2, length=6)
+    policy.world_model_update(batch)
+    policy.check_finite()
+    assert policy.model_optimizer.scaler is not None and policy.ae_optimizer.grad_scaling
+    assert "scaler" in policy.model_optimizer.state_dict()
+    if not torch.cuda.is_available():
+        from sb3_mwm import MWM
+        from tests.pointmass import PixelPointMass
+
+        with pytest.raises(ValueError, match="amp='fp16' needs a CUDA device"):
+            MWM(PixelPointMass(), preset="tiny", amp="fp16", device="cpu")

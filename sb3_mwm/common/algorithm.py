@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mwm.common.buffers import SequenceReplayBuffer
 from sb3_mwm.common.config import MWMConfig, get_config
+from sb3_mwm.common.utils import tune_cpu_malloc
 from sb3_mwm.envs import suite_of
 
 IMAGE_SIZE = 64
@@ -110,7 +111,8 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         replay_storage: str = "auto",
         replay_dir: str | None = None,
         image_key: str = "image",
-        log_update_time: bool = True,
+        log_update_time: bool | None = None,
+        tune_malloc: bool = True,
         log_images_every: int = 0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -137,6 +139,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         self.replay_dir = replay_dir
         self.image_key: str | None = image_key
         self.log_update_time = log_update_time
+        self.tune_malloc = tune_malloc
         self.log_images_every = log_images_every
         super().__init__(
             policy,
@@ -171,6 +174,10 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
 
     # --- construction ---
     def _setup_model(self) -> None:
+        if self.config.amp == "fp16" and self.device.type != "cuda":
+            raise ValueError(f"amp='fp16' needs a CUDA device (this model is on {self.device}); on CPU use amp='bf16'.")
+        if getattr(self, "tune_malloc", True) and self.device.type == "cpu":
+            tune_cpu_malloc()  # halves a CPU update's time (page faults); see its docstring
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(
@@ -323,7 +330,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         return out
 
     def _timed(self, name: str, timings: dict[str, float], fn, *args):
-        if not self.log_update_time:
+        if not (self.log_update_time if self.log_update_time is not None else self.device.type != "cuda"):
             return fn(*args)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -360,6 +367,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             for key, value in self._train_iteration(timings).items():
                 collected[key].append(value)
+        self.policy.check_finite()  # the only host sync of the updates, besides the metrics below
         every = self.log_images_every
         if every and (self._n_updates + gradient_steps) // every > self._n_updates // every:
             self.log_images()

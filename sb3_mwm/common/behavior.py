@@ -69,7 +69,9 @@ class RewardNormalizer(nn.Module):
         if self.momentum is None:
             return reward
         with torch.no_grad():
-            self.magnitude.mul_(self.momentum).add_((1 - self.momentum) * reward.abs().mean())
+            # A non-finite batch (an update about to be skipped) leaves the running magnitude as it was.
+            new = self.momentum * self.magnitude + (1 - self.momentum) * reward.abs().mean().float()
+            self.magnitude.copy_(torch.where(torch.isfinite(new), new, self.magnitude))
         return reward / (self.magnitude + self.eps)
 
 
@@ -97,7 +99,15 @@ class ActorCritic(nn.Module):
         self.critic = Critic(feature, config)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.reward_normalizer = RewardNormalizer(config.reward_norm_momentum)
-        self.register_buffer("critic_updates", torch.zeros((), dtype=torch.long))
+        self.critic_updates = 0  # a host counter (saved as extra state): no device sync to read it
+
+    def get_extra_state(self) -> dict:
+        """The target-update counter, saved with the state dict."""
+        return {"critic_updates": self.critic_updates}
+
+    def set_extra_state(self, state: dict) -> None:
+        """Restore :meth:`get_extra_state`."""
+        self.critic_updates = int(state["critic_updates"])
 
     def imagine(self, world_model: WorldModel, start: State, horizon: int) -> dict[str, torch.Tensor]:
         """Roll the prior forward ``horizon`` steps with the actor from (N, ...) start states.
@@ -124,7 +134,7 @@ class ActorCritic(nn.Module):
 
     def update_target(self) -> None:
         """Hard-copy the critic into the target every ``target_update_every`` updates (first call too)."""
-        if int(self.critic_updates) % self.config.target_update_every == 0:
+        if self.critic_updates % self.config.target_update_every == 0:
             self.target_critic.load_state_dict(self.critic.state_dict())
         self.critic_updates += 1
 

@@ -111,9 +111,12 @@ class MWMConfig:
 
     # --- Precision ---
     amp: str = "none"
-    """Autocast dtype for the updates: ``"none"`` (fp32) or ``"bf16"``."""
+    """Autocast dtype for the updates: ``"none"`` (fp32), ``"bf16"``, or ``"fp16"`` (CUDA only, with a
+    gradient scaler per optimiser)."""
     compile: bool = False
     """``torch.compile`` the networks in place (falls back to eager where compilation fails)."""
+    compile_mode: str = "default"
+    """``torch.compile`` mode: ``"default"``, ``"reduce-overhead"`` (CUDA graphs on GPUs), ``"max-autotune"``."""
 
     # Extra, free-form notes kept with a saved model (e.g. the preset name).
     preset: str = field(default="metaworld")

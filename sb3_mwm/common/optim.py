@@ -1,15 +1,34 @@
-"""Adam with the authors' extras: global-norm clipping, decoupled weight decay, linear warm-up."""
+"""Adam with the authors' extras: global-norm clipping, decoupled weight decay, linear warm-up.
+
+Updates never synchronise the host with the device. Whether a loss (and its gradients) were finite
+is kept on the device; a non-finite update is skipped there (fused Adam's ``found_inf``, the same
+mechanism as AMP's gradient scaler), and :func:`raise_if_not_finite` reads all pending flags with
+one transfer, once per training call, and raises :class:`NonFiniteLossError` for the first bad update.
+"""
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+_sequence = itertools.count()  # orders updates across optimisers, to report the first bad one
+
 
 class NonFiniteLossError(FloatingPointError):
-    """A loss became NaN or infinite: training stops before the optimiser applies it."""
+    """A loss (or its gradients) became NaN or infinite: training stops; that update was not applied."""
+
+
+@dataclass
+class _Pending:
+    sequence: int
+    update: int
+    finite: torch.Tensor  # 0-dim bool on the device
+    loss: torch.Tensor  # 0-dim, detached
+    loss_finite: torch.Tensor
 
 
 class ModuleOptimizer:
@@ -28,8 +47,12 @@ class ModuleOptimizer:
     :param weight_decay: decoupled decay factor per update.
     :param decay_all: decay every parameter (the autoencoder) instead of weight matrices only.
     :param warmup: linear learning-rate warm-up length in updates (0 for none).
-    :param check_finite: stop with :class:`NonFiniteLossError` when a loss is NaN or infinite.
+    :param check_finite: skip non-finite updates and report them (see :func:`raise_if_not_finite`).
+    :param grad_scaling: scale the loss with a ``torch.amp.GradScaler`` (fp16 autocast); overflowing
+        gradients then skip the update and lower the scale silently, as AMP does.
     """
+
+    max_pending = 1000  # pending finite flags before an automatic check (bounds memory without a caller)
 
     def __init__(
         self,
@@ -42,6 +65,7 @@ class ModuleOptimizer:
         decay_all: bool = False,
         warmup: int = 0,
         check_finite: bool = True,
+        grad_scaling: bool = False,
     ):
         self.name = name
         self.params = [p for m in modules for p in m.parameters() if p.requires_grad]
@@ -50,8 +74,13 @@ class ModuleOptimizer:
         self.decay_params = [p for p in self.params if decay_all or p.ndim >= 2]
         self.lr, self.clip, self.weight_decay, self.warmup = lr, clip, weight_decay, warmup
         self.check_finite = check_finite
-        self.optimizer = torch.optim.Adam(self.params, lr=lr, eps=eps)
+        self.grad_scaling = grad_scaling
+        self.scaler: torch.amp.GradScaler | None = None  # built on the first step, on the loss's device
+        self._scaler_state: dict | None = None
+        # Fused Adam: one kernel for every parameter, and it honours ``found_inf`` without a host sync.
+        self.optimizer = torch.optim.Adam(self.params, lr=lr, eps=eps, fused=_fused_supported(self.params))
         self.updates = 0
+        self.pending: list[_Pending] = []
 
     def current_lr(self) -> float:
         """Learning rate of the next update (after warm-up: ``lr``)."""
@@ -59,40 +88,105 @@ class ModuleOptimizer:
             return self.lr
         return self.lr * min(1.0, (self.updates + 1) / self.warmup)
 
+    def _get_scaler(self, device: torch.device) -> torch.amp.GradScaler:
+        if self.scaler is None:
+            self.scaler = torch.amp.GradScaler(device.type)
+            if self._scaler_state is not None:
+                self.scaler.load_state_dict(self._scaler_state)
+        return self.scaler
+
     def step(self, loss: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Backpropagate ``loss`` into this optimiser's parameters and apply one update."""
-        if self.check_finite and not bool(torch.isfinite(loss.detach())):
-            raise NonFiniteLossError(
-                f"The {self.name} loss is {loss.item()} at {self.name} update {self.updates + 1}: "
-                "training stopped before applying it (parameters are unchanged by this update). "
-                "Lower the learning rate, check the rewards for NaN/inf, or disable mixed precision."
-            )
+        """Backpropagate ``loss`` into this optimiser's parameters and apply one update (no host sync)."""
+        loss_finite = torch.isfinite(loss.detach())
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        scaler = self._get_scaler(loss.device) if self.grad_scaling else None
+        if scaler is not None:
+            scaler.scale(loss).backward()
+            scaler.unscale_(self.optimizer)
+        else:
+            loss.backward()
         grads = [p.grad for p in self.params if p.grad is not None]
         if self.clip:
             grad_norm = nn.utils.clip_grad_norm_(self.params, self.clip, foreach=True)
         else:
             grad_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        applied = loss_finite & torch.isfinite(grad_norm)
         lr = self.current_lr()
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        self.optimizer.step()
+        if scaler is not None:
+            scaler.step(self.optimizer)  # skips on overflow, on the device (fused Adam)
+            scaler.update()
+        elif self.check_finite and self.optimizer.defaults.get("fused"):
+            self.optimizer.found_inf = (~applied).float()
+            try:
+                self.optimizer.step()
+            finally:
+                del self.optimizer.found_inf
+        else:
+            self.optimizer.step()
         if self.weight_decay:
             with torch.no_grad():
-                torch._foreach_mul_(self.decay_params, 1.0 - self.weight_decay)
+                keep = 1.0 - self.weight_decay * applied.to(self.decay_params[0].dtype)
+                torch._foreach_mul_(self.decay_params, keep)
         self.updates += 1
+        if self.check_finite:
+            # With a scaler, overflowing gradients are routine (the scale adapts): only the loss counts.
+            finite = loss_finite if scaler is not None else applied
+            self.pending.append(_Pending(next(_sequence), self.updates, finite, loss.detach(), loss_finite))
+            if len(self.pending) >= self.max_pending:
+                self.raise_if_not_finite()
         return {f"{self.name}_grad_norm": grad_norm.detach(), f"{self.name}_lr": torch.tensor(lr)}
+
+    def raise_if_not_finite(self) -> None:
+        """Raise :class:`NonFiniteLossError` if an update since the last check was non-finite."""
+        raise_if_not_finite([self])
 
     def zero_grad(self) -> None:
         """Drop the gradients of this optimiser's parameters."""
         self.optimizer.zero_grad(set_to_none=True)
 
     def state_dict(self) -> dict:
-        """Adam's state and the update counter (which drives the warm-up)."""
-        return {"adam": self.optimizer.state_dict(), "updates": self.updates}
+        """Adam's state, the update counter (which drives the warm-up) and the gradient scaler's state."""
+        state = {"adam": self.optimizer.state_dict(), "updates": self.updates}
+        if self.scaler is not None:
+            state["scaler"] = self.scaler.state_dict()
+        return state
 
     def load_state_dict(self, state: dict, strict: bool = True) -> None:
         """Restore what :meth:`state_dict` returned (``strict`` is accepted for SB3's ``set_parameters``)."""
         self.optimizer.load_state_dict(state["adam"])
         self.updates = int(state["updates"])
+        self._scaler_state = state.get("scaler")
+        if self.scaler is not None and self._scaler_state is not None:
+            self.scaler.load_state_dict(self._scaler_state)
+
+
+def raise_if_not_finite(optimizers: Iterable[ModuleOptimizer]) -> None:
+    """Read every pending finite flag of ``optimizers`` (one device-to-host transfer) and clear them.
+
+    Raises :class:`NonFiniteLossError` naming the earliest non-finite update; that update, and any later
+    non-finite one, was skipped on the device, so the parameters never saw a NaN.
+    """
+    records = [(opt, record) for opt in optimizers for record in opt.pending]
+    for opt in optimizers:
+        opt.pending = []
+    if not records:
+        return
+    flags = torch.stack([record.finite for _, record in records]).cpu()
+    if bool(flags.all()):
+        return
+    opt, record = min(
+        (pair for pair, finite in zip(records, flags.tolist()) if not finite), key=lambda pair: pair[1].sequence
+    )
+    value = record.loss.float().item()
+    what = f"loss is {value}" if not bool(record.loss_finite) else f"loss is {value} but its gradients are not finite,"
+    raise NonFiniteLossError(
+        f"The {opt.name} {what} at {opt.name} update {record.update}: training stopped, and that update was "
+        "skipped (the parameters are unchanged by it). Lower the learning rate, check the rewards for "
+        "NaN/inf, or disable mixed precision."
+    )
+
+
+def _fused_supported(params: list[torch.Tensor]) -> bool:
+    return all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)

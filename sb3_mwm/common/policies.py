@@ -11,9 +11,12 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_mwm.common.behavior import ActorCritic
 from sb3_mwm.common.config import MWMConfig
-from sb3_mwm.common.optim import ModuleOptimizer
+from sb3_mwm.common.optim import ModuleOptimizer, raise_if_not_finite
 from sb3_mwm.common.rssm import State, flatten_state
 from sb3_mwm.common.world_model import WorldModel
+
+# Autocast dtypes of ``config.amp`` (fp16 also scales each loss with a GradScaler).
+AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 # What ``predict`` carries between calls, per env: (deter (n, deter), stoch (n, S*K), prev_action (n, A)).
 RecurrentState = tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -43,8 +46,11 @@ class DreamerPolicy(BasePolicy):
         super().__init__(observation_space, action_space, squash_output=True)
         self.config = config if config is not None else MWMConfig()
         self.image_key = image_key
-        if self.config.amp not in ("none", "bf16"):
-            raise ValueError(f"amp must be 'none' or 'bf16', got {self.config.amp!r}")
+        if self.config.amp not in AMP_DTYPES:
+            raise ValueError(f"amp must be one of {sorted(AMP_DTYPES)}, got {self.config.amp!r}")
+        modes = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+        if self.config.compile_mode not in modes:
+            raise ValueError(f"compile_mode must be one of {modes}, got {self.config.compile_mode!r}")
         self.action_dim = int(np.prod(action_space.shape))
         self.world_model = self.build_world_model()
         self.actor_critic = ActorCritic(self.world_model.rssm.feature_size, self.action_dim, self.config)
@@ -66,7 +72,7 @@ class DreamerPolicy(BasePolicy):
         hot = (ViT, MLP, LayerNormGRUCell, *self.compiled_module_types())
         for module in self.modules():
             if isinstance(module, hot):
-                module.compile(dynamic=False)
+                module.compile(dynamic=False, mode=self.config.compile_mode)
 
     def compiled_module_types(self) -> tuple[type, ...]:
         """Further module types that :meth:`compile_networks` compiles (subclasses add their stems)."""
@@ -80,7 +86,7 @@ class DreamerPolicy(BasePolicy):
     def build_optimizers(self) -> None:
         """The world-model, actor and critic optimisers (SPEC §3-§4)."""
         config = self.config
-        common = {"eps": config.adam_eps, "clip": config.grad_clip}
+        common = {"eps": config.adam_eps, "clip": config.grad_clip, "grad_scaling": config.amp == "fp16"}
         self.model_optimizer = ModuleOptimizer(
             "model", [self.world_model], config.model_lr, weight_decay=config.model_weight_decay, **common
         )
@@ -99,6 +105,10 @@ class DreamerPolicy(BasePolicy):
         """Attribute names of the optimisers (saved by the algorithm)."""
         return ["model_optimizer", "actor_optimizer", "critic_optimizer"]
 
+    def check_finite(self) -> None:
+        """Raise ``NonFiniteLossError`` for the first non-finite update since the last check (one sync)."""
+        raise_if_not_finite([opt for name in self.optimizer_names() if (opt := getattr(self, name)) is not None])
+
     def _get_constructor_parameters(self) -> dict:
         data = super()._get_constructor_parameters()
         data.update(config=self.config, image_key=self.image_key)
@@ -106,10 +116,11 @@ class DreamerPolicy(BasePolicy):
 
     # --- helpers ---
     def autocast(self):
-        """bf16 autocast when ``config.amp == "bf16"``, else nothing."""
-        if self.config.amp == "bf16":
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        """Autocast to ``config.amp``'s dtype (bf16 / fp16), or nothing for fp32."""
+        dtype = AMP_DTYPES[self.config.amp]
+        if dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=dtype)
 
     def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, T, C, H, W) uint8 frames -> (world-model inputs, reconstruction targets)."""
@@ -144,7 +155,7 @@ class DreamerPolicy(BasePolicy):
         predicted = self.decode_pixels(torch.cat(features, 1))
         return {"true": frames.float() / 255.0, "predicted": predicted}
 
-    # --- updates (each returns detached scalar metrics; no host sync besides the finite check) ---
+    # --- updates (each returns detached scalar metrics on the device; none synchronises with the host) ---
     def world_model_update(self, batch: dict[str, torch.Tensor]) -> tuple[State, dict[str, torch.Tensor]]:
         """One world-model step on a (B, T) batch -> (detached posterior states, metrics)."""
         inputs, target = self.model_inputs(batch["observation"])

@@ -38,7 +38,10 @@ class MWM(DreamerAlgorithm):
     :param replay_storage: ``"memory"``, ``"disk"`` (np.memmap) or ``"auto"``.
     :param replay_dir: folder of disk replay storage (a temporary one by default).
     :param image_key: the image entry when observations are a Dict.
-    :param log_update_time: log each component's update time (synchronises CUDA around it).
+    :param log_update_time: log each component's update time; it synchronises a GPU around each update,
+        so the default (``None``) logs times on CPU only.
+    :param tune_malloc: on CPU, keep freed memory in the process (``tune_cpu_malloc``): about 2x faster
+        updates on glibc, at the cost of holding the peak memory.
     :param log_images_every: every this many training iterations, log the AE reconstruction grid and the
         world model's open-loop prediction video to the logger's image-capable outputs (0: never).
     :param stats_window_size: episodes averaged in the rollout statistics.
@@ -97,6 +100,8 @@ class MWM(DreamerAlgorithm):
         last: dict[str, torch.Tensor] = {}
         for i in range(updates):
             last = self._autoencoder_update(timings)
+            if (i + 1) % 100 == 0 or i + 1 == updates:
+                self.policy.check_finite()
             if self.verbose >= 1 and (i + 1) % max(updates // 10, 1) == 0:
                 print(f"  AE init {i + 1}/{updates}: loss {float(last['ae_loss']):.4f}")
         for key, value in last.items():

@@ -43,6 +43,7 @@ class MWMPolicy(DreamerPolicy):
             weight_decay=config.ae_weight_decay,
             decay_all=True,
             warmup=config.ae_warmup,
+            grad_scaling=config.amp == "fp16",
         )
 
     def optimizer_names(self) -> list[str]:
