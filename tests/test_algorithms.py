@@ -337,3 +337,17 @@ def test_dict_observations_with_an_image_key():
     assert model.n_model_updates > 0
     action, _ = model.predict(DictEnv().reset(seed=0)[0])
     assert action.shape == (2,)
+
+
+@algos
+def test_device_resident_replay_trains_like_the_host_replay(algo):
+    """``replay_storage="device"`` (a GPU-resident replay; here on the CPU) trains the same model."""
+    import torch
+
+    results = []
+    for storage in ("memory", "device"):
+        model = fast_model(algo, replay_storage=storage)
+        model.learn(80)
+        results.append(torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach())
+    assert model.replay_buffer.storage == "device" and model.n_model_updates > 0
+    torch.testing.assert_close(results[0], results[1])

@@ -344,3 +344,18 @@ def test_parameter_count_helper():
     assert counts["total"] == count_parameters(policy)
     assert counts["total_without_target"] == counts["total"] - counts["target_critic"]
     assert "autoencoder" in format_parameter_counts(counts)
+
+
+def test_straight_through_categorical_samples_its_distribution():
+    from sb3_mwm.common.distributions import sample_one_hot_straight_through
+
+    torch.manual_seed(0)
+    logits = (torch.randn(32) * 2).expand(100_000, 1, 32).clone().requires_grad_(True)
+    sample = sample_one_hot_straight_through(logits)  # (N, 1, 32) one-hot
+    assert torch.allclose(sample.detach().sum(-1), torch.ones(100_000, 1))
+    probs = torch.softmax(logits[0, 0].detach(), -1)
+    counts = sample.detach().sum((0, 1))
+    chi2 = (((counts - 100_000 * probs) ** 2) / (100_000 * probs)).sum()
+    assert chi2 < 70  # 31 degrees of freedom: p < 1e-4 above 70
+    (sample * torch.arange(32.0)).sum().backward()  # straight-through: gradients reach the logits
+    assert logits.grad is not None and logits.grad.abs().sum() > 0

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from sb3_mwm.common.buffers import SequenceReplayBuffer
+from sb3_mwm.common.buffers import SequenceBatch, SequenceReplayBuffer
 
 OBS = spaces.Box(0, 255, (3, 64, 64), np.uint8)
 ACT = spaces.Box(-1, 1, (2,), np.float32)
@@ -163,3 +163,28 @@ def test_own_temporary_disk_folder_is_removed_with_the_buffer(tmp_path):
     del kept
     gc.collect()
     assert (tmp_path / "mine" / "observation.npy").exists()
+
+
+def test_device_storage_samples_what_memory_storage_does(tmp_path):
+    """``storage="device"`` keeps torch tensors on the device (here the CPU; a GPU in use)."""
+    import torch
+
+    device = SequenceReplayBuffer(400, OBS, ACT, n_envs=2, storage="device", device="cpu", seed=5)
+    memory = SequenceReplayBuffer(400, OBS, ACT, n_envs=2, storage="memory", seed=5)
+    for buffer in (device, memory):
+        fill(buffer, [[20, 35, 200], [15, 200]])  # the ring (200 rows per env) wraps
+    assert isinstance(device.data["observation"], torch.Tensor) and device.data["observation"].dtype == torch.uint8
+    a, b = device.sample(8, 10), memory.sample(8, 10)
+    for name in a._fields:
+        assert isinstance(getattr(a, name), torch.Tensor)
+        np.testing.assert_array_equal(getattr(a, name).numpy(), getattr(b, name))
+    check_windows(SequenceBatch(*(x.numpy() for x in device.sample(16, 12))))
+    memory.sample(16, 12)  # keep the two generators in step
+    frames, rewards = device.sample_frames(5)
+    np.testing.assert_array_equal(frames.numpy(), memory.sample_frames(5)[0])
+    # It saves like any replay and loads into another storage.
+    device.save(tmp_path / "replay")
+    restored = SequenceReplayBuffer(400, OBS, ACT, n_envs=2, storage="memory", seed=0)
+    restored.load(tmp_path / "replay")
+    np.testing.assert_array_equal(restored.data["observation"], device.data["observation"].numpy())
+    np.testing.assert_array_equal(restored.data["is_first"], device.data["is_first"].numpy())

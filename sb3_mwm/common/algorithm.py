@@ -203,6 +203,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
             directory=self.replay_dir,
             image_key=self.image_key,
             seed=self.seed,
+            device=self.device,
         )
 
     def _excluded_save_params(self) -> list[str]:
@@ -316,11 +317,15 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         return RolloutReturn(steps * env.num_envs, episodes, continue_training=True)
 
     # --- training ---
-    def _to_device(self, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        """One host-to-device copy per array; frames stay uint8 until the device normalises them."""
+    def _to_device(self, arrays: dict[str, np.ndarray | torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One pinned host-to-device copy per array (none for a device replay's tensors); frames stay
+        uint8 until the device normalises them."""
         pin = self.device.type == "cuda"
         out = {}
         for name, array in arrays.items():
+            if isinstance(array, torch.Tensor):  # replay_storage="device": already there
+                out[name] = array.float() if array.dtype == torch.bool else array
+                continue
             tensor = torch.from_numpy(np.ascontiguousarray(array))
             if tensor.dtype == torch.bool:
                 tensor = tensor.float()

@@ -12,6 +12,7 @@ import weakref
 from typing import NamedTuple
 
 import numpy as np
+import torch
 from gymnasium import spaces
 
 logger = logging.getLogger(__name__)
@@ -20,14 +21,20 @@ _FIELDS = ("observation", "action", "reward", "is_first", "is_terminal")
 _COPY_CHUNK = 4096  # rows per chunk when copying to or from disk
 
 
-class SequenceBatch(NamedTuple):
-    """(B, T, ...) numpy windows; ``action[t]`` is the action that led to ``observation[t]``."""
+_TORCH_DTYPES = {np.uint8: torch.uint8, np.float32: torch.float32, np.bool_: torch.bool}
 
-    observation: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    is_first: np.ndarray
-    is_terminal: np.ndarray
+
+class SequenceBatch(NamedTuple):
+    """(B, T, ...) windows; ``action[t]`` is the action that led to ``observation[t]``.
+
+    numpy arrays, or tensors already on the device for ``storage="device"``.
+    """
+
+    observation: np.ndarray | torch.Tensor
+    action: np.ndarray | torch.Tensor
+    reward: np.ndarray | torch.Tensor
+    is_first: np.ndarray | torch.Tensor
+    is_terminal: np.ndarray | torch.Tensor
 
 
 def available_memory() -> int:
@@ -60,11 +67,13 @@ class SequenceReplayBuffer:
     :param action_space: a Box.
     :param n_envs: number of parallel envs.
     :param prioritize_ends: favour windows ending at episode ends.
-    :param storage: ``"memory"``, ``"disk"`` (np.memmap files in ``directory``) or ``"auto"`` (memory if
-        the estimate fits in half the available memory, else disk).
+    :param storage: ``"memory"``, ``"disk"`` (np.memmap files in ``directory``), ``"auto"`` (memory if
+        the estimate fits in half the available memory, else disk), or ``"device"``: torch tensors on
+        ``device`` (a GPU-resident replay: sampling gathers on the GPU and only the indices travel).
     :param directory: where disk storage lives (a new temporary folder by default).
     :param image_key: the image entry of Dict observations.
     :param seed: seed of the sampling generator.
+    :param device: where ``storage="device"`` keeps the replay.
     """
 
     def __init__(
@@ -78,9 +87,11 @@ class SequenceReplayBuffer:
         directory: str | os.PathLike | None = None,
         image_key: str | None = None,
         seed: int | None = None,
+        device: torch.device | str = "cpu",
     ):
-        if storage not in ("memory", "disk", "auto"):
-            raise ValueError(f"storage must be 'memory', 'disk' or 'auto', got {storage!r}")
+        if storage not in ("memory", "disk", "auto", "device"):
+            raise ValueError(f"storage must be 'memory', 'disk', 'auto' or 'device', got {storage!r}")
+        self.device = torch.device(device)
         self.n_envs = n_envs
         self.capacity = max(buffer_size // n_envs, 1)
         self.buffer_size = self.capacity * n_envs
@@ -117,6 +128,11 @@ class SequenceReplayBuffer:
                 name: np.lib.format.open_memmap(self.directory / f"{name}.npy", "w+", dtype, shape)
                 for name, (shape, dtype) in shapes.items()
             }
+        elif self.storage == "device":
+            self.data = {
+                name: torch.zeros(shape, dtype=_TORCH_DTYPES[dtype], device=self.device)
+                for name, (shape, dtype) in shapes.items()
+            }
         else:
             # np.zeros maps pages lazily: memory is used as the replay fills.
             self.data = {name: np.zeros(shape, dtype) for name, (shape, dtype) in shapes.items()}
@@ -125,6 +141,15 @@ class SequenceReplayBuffer:
         self.episode_starts: list[list[int]] = [[] for _ in range(n_envs)]  # absolute rows, per env
 
     def _choose_storage(self, storage: str) -> str:
+        if storage == "device" and self.device.type == "cuda":
+            free = torch.cuda.mem_get_info(self.device)[0]
+            if self.nbytes > 0.8 * free:
+                raise MemoryError(
+                    f"A replay of {self.buffer_size:,} steps needs {self.nbytes / 2**30:.1f} GiB but {self.device} "
+                    f"has {free / 2**30:.1f} GiB free (the networks need the rest): lower buffer_size or use "
+                    "replay_storage='memory'."
+                )
+            return storage
         available = available_memory()
         fits = self.nbytes <= 0.9 * available
         if storage == "memory" and not fits:
@@ -150,12 +175,20 @@ class SequenceReplayBuffer:
 
     def _write(self, envs: np.ndarray, observation, action, reward, is_first, is_terminal) -> None:
         rows = self.count[envs] % self.capacity
-        self.data["observation"][rows, envs] = observation
-        self.data["action"][rows, envs] = action
-        self.data["reward"][rows, envs] = reward
-        self.data["is_first"][rows, envs] = is_first
-        self.data["is_terminal"][rows, envs] = is_terminal
+        values = {"observation": observation, "action": action, "reward": reward}
+        values.update(is_first=is_first, is_terminal=is_terminal)
+        if self.storage == "device":
+            rows, envs_index = self._tensor(rows), self._tensor(envs)
+            for name, value in values.items():
+                array = self.data[name]
+                array[rows, envs_index] = torch.as_tensor(np.asarray(value), device=self.device).to(array.dtype)
+        else:
+            for name, value in values.items():
+                self.data[name][rows, envs] = value
         self.count[envs] += 1
+
+    def _tensor(self, index: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(index, device=self.device)
 
     def _image(self, observation):
         return observation[self.image_key] if self.image_key is not None else observation
@@ -228,6 +261,8 @@ class SequenceReplayBuffer:
         first = np.clip(first, low[env], high[env] - length)
         rows = (first[:, None] + np.arange(length)) % self.capacity  # (B, T)
         columns = env[:, None]
+        if self.storage == "device":
+            rows, columns = self._tensor(rows), self._tensor(columns)  # the only transfer: the indices
         batch = {name: self.data[name][rows, columns] for name in _FIELDS}
         batch["is_first"][:, 0] = True
         return SequenceBatch(**batch)
@@ -240,6 +275,8 @@ class SequenceReplayBuffer:
             raise ValueError("The replay is empty: collect steps before sampling.")
         env = self.rng.choice(self.n_envs, size=batch_size, p=sizes / sizes.sum())
         row = (low[env] + self.rng.integers(0, sizes[env])) % self.capacity
+        if self.storage == "device":
+            row, env = self._tensor(row), self._tensor(env)
         return self.data["observation"][row, env], self.data["reward"][row, env]
 
     # --- persistence ---
@@ -249,10 +286,12 @@ class SequenceReplayBuffer:
         path.mkdir(parents=True, exist_ok=True)
         filled = int(min(self.count.max(initial=0), self.capacity))
         for name, array in self.data.items():
-            out = np.lib.format.open_memmap(path / f"{name}.npy", "w+", array.dtype, (filled, *array.shape[1:]))
+            dtype = array.dtype if isinstance(array, np.ndarray) else array[:1].cpu().numpy().dtype
+            out = np.lib.format.open_memmap(path / f"{name}.npy", "w+", dtype, (filled, *array.shape[1:]))
             for begin in range(0, filled, _COPY_CHUNK):
                 end = min(begin + _COPY_CHUNK, filled)
-                out[begin:end] = array[begin:end]
+                chunk = array[begin:end]
+                out[begin:end] = chunk.cpu().numpy() if isinstance(chunk, torch.Tensor) else chunk
             out.flush()
             del out
         meta = {
@@ -284,7 +323,10 @@ class SequenceReplayBuffer:
             source = np.load(path / f"{name}.npy", mmap_mode="r")
             for begin in range(0, len(source), _COPY_CHUNK):
                 end = min(begin + _COPY_CHUNK, len(source))
-                array[begin:end] = source[begin:end]
+                chunk = source[begin:end]
+                if isinstance(array, torch.Tensor):
+                    chunk = torch.from_numpy(np.ascontiguousarray(chunk)).to(self.device)
+                array[begin:end] = chunk
         self.count = np.asarray(meta["count"], np.int64)
         self.needs_first = np.asarray(meta["needs_first"], np.bool_)
         self.episode_starts = [list(map(int, starts)) for starts in meta["episode_starts"]]

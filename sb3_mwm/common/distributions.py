@@ -21,8 +21,12 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 def sample_one_hot_straight_through(logits: torch.Tensor) -> torch.Tensor:
     """One-hot sample of ``(..., S, K)`` logits with straight-through gradients (sample + p - sg(p))."""
     probs = torch.softmax(logits, -1)
-    index = torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1).reshape(probs.shape[:-1])
-    sample = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+    classes = probs.shape[-1]
+    # Inverse-CDF sampling, one uniform per variable: the same distribution as torch.multinomial, which
+    # draws one exponential per class and was 16x slower on (80 000, 32) probabilities.
+    uniform = torch.rand((*probs.shape[:-1], 1), device=probs.device, dtype=torch.float32)
+    index = (probs.detach().float().cumsum(-1) < uniform).sum(-1).clamp_(max=classes - 1)
+    sample = F.one_hot(index, classes).to(probs.dtype)
     return sample + probs - probs.detach()
 
 

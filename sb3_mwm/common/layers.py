@@ -58,7 +58,13 @@ class Attention(nn.Module):
         batch, tokens, dim = x.shape  # (B, N, D)
         # unbind, not qkv[0], qkv[1], qkv[2]: its backward is one stack instead of three zero-fill-and-copy.
         q, k, v = self.qkv(x).view(batch, tokens, 3, self.heads, dim // self.heads).permute(2, 0, 3, 1, 4).unbind(0)
-        out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, N, D/heads)
+        if q.device.type == "cpu" and q.dtype in (torch.bfloat16, torch.float16):
+            # CPU's reduced-precision flash-attention backward is 4x slower than its fp32 one (measured in
+            # benchmarks/results/throughput.md): attend in fp32, a precision gain at no cost.
+            with torch.autocast("cpu", enabled=False):  # autocast would cast the fp32 inputs back down
+                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float()).to(q.dtype)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, N, D/heads)
         return self.proj(out.transpose(1, 2).reshape(batch, tokens, dim))
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sb3_mwm.common.config import MWMConfig
@@ -88,4 +89,5 @@ class FeatureDecoder(nn.Module):
 
     def loss(self, feature: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """(B, T) squared errors against the detached (B, T, N, D) targets."""
-        return ((self(feature) - target) ** 2).sum(-1).mean(-1)
+        # mse_loss: one fused kernel each way instead of sub, pow, and their backward (same values).
+        return F.mse_loss(self(feature).float(), target.float(), reduction="none").sum(-1).mean(-1)

@@ -35,7 +35,8 @@ class MWM(DreamerAlgorithm):
     :param batch_size: world-model batch in sequences (50 Meta-World, 16 DMC), each ``batch_length`` long.
     :param train_freq: policy steps between training iterations (default 5).
     :param gradient_steps: training iterations each time.
-    :param replay_storage: ``"memory"``, ``"disk"`` (np.memmap) or ``"auto"``.
+    :param replay_storage: ``"memory"``, ``"disk"`` (np.memmap), ``"auto"`` (memory if it fits in half
+        the free memory, else disk) or ``"device"`` (GPU-resident: sampling gathers on the GPU).
     :param replay_dir: folder of disk replay storage (a temporary one by default).
     :param image_key: the image entry when observations are a Dict.
     :param log_update_time: log each component's update time; it synchronises a GPU around each update,
