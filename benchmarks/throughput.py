@@ -29,6 +29,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from sb3_mwm import MWM, DreamerV2
 from sb3_mwm.benchmarking import environment_record
 
+ACTION_REPEAT = 2  # env steps per policy step in every suite's protocol (SPEC)
+
 
 class SyntheticPixels(gym.Env):
     """64x64 frames of noise with random rewards: the benchmark only needs the shapes."""
@@ -61,18 +63,31 @@ def fill_replay(model, episodes: int, length: int, seed: int = 0) -> None:
             obs = next_obs
 
 
-def matmul_gflops(device: torch.device, dtype: torch.dtype, size: int = 2048, repeats: int = 10) -> float:
-    """The device's dense matmul throughput in GFLOP/s."""
+def matmul_gflops(
+    device: torch.device, dtype: torch.dtype, size: int = 2048, repeats: int = 10, rounds: int = 3
+) -> float:
+    """The device's dense matmul throughput in GFLOP/s: the best of ``rounds`` timings (a peak, so the
+    fastest round is the estimate; slower ones measure interference)."""
     a = torch.randn(size, size, device=device, dtype=dtype)
     b = torch.randn(size, size, device=device, dtype=dtype)
     for _ in range(2):
         a @ b
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    _sync(device)
-    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+    best = 0.0
+    for _ in range(rounds):
+        _sync(device)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+        _sync(device)
+        best = max(best, 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9)
+    return best
+
+
+def update_hours_per_500k_env_steps(iteration_ms: float, config) -> float:
+    """Hours of training updates per 500K env steps: 500K / action repeat policy steps, one iteration
+    every ``train_every`` of them (env stepping and acting not included)."""
+    iterations = 500_000 / ACTION_REPEAT / config.train_every
+    return iterations * iteration_ms / 1000 / 3600
 
 
 def _sync(device: torch.device) -> None:
@@ -130,6 +145,7 @@ def measure(algo: str, args) -> dict:
         "achieved_gflops": tflop * 1e3 / (iteration_ms / 1000),
         "fraction_of_ceiling": tflop * 1e3 / (iteration_ms / 1000) / ceiling,
         "peak_mem_mb": peak_mb,
+        "update_hours_per_500k_env_steps": update_hours_per_500k_env_steps(iteration_ms, model.config),
         "matmul_gflops": ceiling,
         "parameters": sum(p.numel() for p in model.policy.parameters()),
     }
@@ -179,6 +195,9 @@ def main(argv=None) -> None:
     print(f"matmul ceiling ({args.amp if args.amp != 'none' else 'fp32'}): {first['matmul_gflops']:.0f} GFLOP/s")
     if "mwm_over_dreamerv2" in report:
         print(f"MWM / DreamerV2 iteration time: {report['mwm_over_dreamerv2']:.2f} (paper: 1.57)")
+    for algo, r in results.items():
+        hours = r["update_hours_per_500k_env_steps"]
+        print(f"{algo}: {hours:.1f} h of updates per 500K env steps (paper, MWM on a GPU: 5.5 h in all)")
     if args.json:
         pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.json).write_text(json.dumps(report, indent=1))

@@ -136,3 +136,27 @@ def test_metaworld_specs_use_the_papers_budgets():
     assert metaworld_specs(["reach"], [0], budget_scale=0.01)[0].budget == 10_000  # never below the first eval
     with pytest.raises(ValueError, match="Unknown Meta-World task"):
         metaworld_specs(["pusj"], [0])
+
+
+def test_throughput_benchmark_writes_its_table_and_json(tmp_path, capsys):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import throughput
+
+    out = tmp_path / "throughput.json"
+    throughput.main(
+        ["--preset", "tiny", "--iterations", "1", "--episodes", "2", "--episode-length", "40", "--json", str(out)]
+    )
+    report = json.loads(out.read_text())
+    for algo in ("mwm", "dreamerv2"):
+        result = report[algo]
+        for key in ("iteration_ms", "wm_ms", "ac_ms", "tflop_per_iteration", "fraction_of_ceiling", "peak_mem_mb"):
+            assert result[key] > 0, (algo, key)
+        # The parts are timed inside the iteration, so they cannot exceed it.
+        assert result["ae_ms"] + result["wm_ms"] + result["ac_ms"] <= result["iteration_ms"] * 1.01
+        assert result["update_hours_per_500k_env_steps"] == pytest.approx(
+            500_000 / 2 / 2 * result["iteration_ms"] / 1000 / 3600  # tiny preset: an iteration every 2 steps
+        )
+    assert report["mwm"]["ae_ms"] > 0 and report["dreamerv2"]["ae_ms"] == 0
+    assert report["mwm"]["tflop_per_iteration"] > report["dreamerv2"]["tflop_per_iteration"] * 0.5
+    assert report["mwm_over_dreamerv2"] > 0 and "torch" in report["versions"] and report["matmul_gflops"] > 0
+    assert "MWM / DreamerV2 iteration time" in capsys.readouterr().out
