@@ -28,6 +28,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_mwm import MWM, DreamerV2
 from sb3_mwm.benchmarking import environment_record
+from sb3_mwm.common.policies import AMP_DTYPES, COMPILE_MODES
 
 ACTION_REPEAT = 2  # env steps per policy step in every suite's protocol (SPEC)
 
@@ -134,7 +135,7 @@ def measure(algo: str, args) -> dict:
         peak_mb = torch.cuda.max_memory_allocated(device) / 2**20
     else:
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the process so far
-    dtype = {"none": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[args.amp]
+    dtype = AMP_DTYPES[args.amp] or torch.float32
     ceiling = matmul_gflops(device, dtype)
     return {
         "iteration_ms": iteration_ms,
@@ -158,9 +159,9 @@ def main(argv=None) -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none", help="fp16: CUDA only")
+    parser.add_argument("--amp", choices=list(AMP_DTYPES), default="none", help="fp16: CUDA only")
     parser.add_argument("--compile", action="store_true", help="torch.compile the update's modules")
-    parser.add_argument("--compile-mode", default="default", help="e.g. reduce-overhead (CUDA graphs)")
+    parser.add_argument("--compile-mode", choices=COMPILE_MODES, default="default", help="reduce-overhead: CUDA graphs")
     parser.add_argument(
         "--no-tune-malloc", action="store_true", help="leave glibc's malloc as it is (the 'before' measurement)"
     )

@@ -323,15 +323,11 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         pin = self.device.type == "cuda"
         out = {}
         for name, array in arrays.items():
-            if isinstance(array, torch.Tensor):  # replay_storage="device": already there
-                out[name] = array.float() if array.dtype == torch.bool else array
-                continue
-            tensor = torch.from_numpy(np.ascontiguousarray(array))
-            if tensor.dtype == torch.bool:
-                tensor = tensor.float()
-            if pin:
-                tensor = tensor.pin_memory()
-            out[name] = tensor.to(self.device, non_blocking=pin)
+            tensor = array  # replay_storage="device": already there
+            if not isinstance(array, torch.Tensor):
+                tensor = torch.from_numpy(np.ascontiguousarray(array))
+                tensor = (tensor.pin_memory() if pin else tensor).to(self.device, non_blocking=pin)
+            out[name] = tensor.float() if tensor.dtype == torch.bool else tensor  # flags: 1 byte each in transit
         return out
 
     def _timed(self, name: str, timings: dict[str, float], fn, *args):

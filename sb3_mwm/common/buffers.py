@@ -22,6 +22,7 @@ _COPY_CHUNK = 4096  # rows per chunk when copying to or from disk
 
 
 _TORCH_DTYPES = {np.uint8: torch.uint8, np.float32: torch.float32, np.bool_: torch.bool}
+_NUMPY_DTYPES = {torch_dtype: np.dtype(numpy_dtype) for numpy_dtype, torch_dtype in _TORCH_DTYPES.items()}
 
 
 class SequenceBatch(NamedTuple):
@@ -286,7 +287,7 @@ class SequenceReplayBuffer:
         path.mkdir(parents=True, exist_ok=True)
         filled = int(min(self.count.max(initial=0), self.capacity))
         for name, array in self.data.items():
-            dtype = array.dtype if isinstance(array, np.ndarray) else array[:1].cpu().numpy().dtype
+            dtype = _NUMPY_DTYPES[array.dtype] if isinstance(array, torch.Tensor) else array.dtype
             out = np.lib.format.open_memmap(path / f"{name}.npy", "w+", dtype, (filled, *array.shape[1:]))
             for begin in range(0, filled, _COPY_CHUNK):
                 end = min(begin + _COPY_CHUNK, filled)

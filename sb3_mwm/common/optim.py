@@ -105,10 +105,10 @@ class ModuleOptimizer:
             scaler.unscale_(self.optimizer)
         else:
             loss.backward()
-        grads = [p.grad for p in self.params if p.grad is not None]
         if self.clip:
             grad_norm = nn.utils.clip_grad_norm_(self.params, self.clip, foreach=True)
         else:
+            grads = [p.grad for p in self.params if p.grad is not None]
             grad_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
         applied = loss_finite & torch.isfinite(grad_norm)
         lr = self.current_lr()

@@ -17,6 +17,8 @@ from sb3_mwm.common.world_model import WorldModel
 
 # Autocast dtypes of ``config.amp`` (fp16 also scales each loss with a GradScaler).
 AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+# ``torch.compile`` modes of ``config.compile_mode``.
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 # What ``predict`` carries between calls, per env: (deter (n, deter), stoch (n, S*K), prev_action (n, A)).
 RecurrentState = tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -48,9 +50,8 @@ class DreamerPolicy(BasePolicy):
         self.image_key = image_key
         if self.config.amp not in AMP_DTYPES:
             raise ValueError(f"amp must be one of {sorted(AMP_DTYPES)}, got {self.config.amp!r}")
-        modes = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-        if self.config.compile_mode not in modes:
-            raise ValueError(f"compile_mode must be one of {modes}, got {self.config.compile_mode!r}")
+        if self.config.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {self.config.compile_mode!r}")
         self.action_dim = int(np.prod(action_space.shape))
         self.world_model = self.build_world_model()
         self.actor_critic = ActorCritic(self.world_model.rssm.feature_size, self.action_dim, self.config)
