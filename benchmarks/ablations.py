@@ -15,8 +15,14 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_mwm.benchmarking import metaworld_specs, run_all, summarize
-from sb3_mwm.common.config import parse_overrides
+from sb3_mwm.benchmarking import (
+    add_metaworld_arguments,
+    add_run_arguments,
+    metaworld_run_fields,
+    metaworld_specs,
+    run_all,
+    summarize,
+)
 
 VARIANTS: dict[str, tuple[str, dict]] = {
     "mwm": ("mwm", {}),
@@ -40,47 +46,21 @@ def main(argv=None) -> None:
     parser.add_argument("--variants", nargs="+", default=["mwm", "mwm-cls", "mwm-pixel-mask"], choices=list(VARIANTS))
     parser.add_argument("--tasks", nargs="+", default=["drawer-open", "push", "pick-place"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--budget-scale", type=float, default=1.0)
-    parser.add_argument("--preset", default="metaworld")
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--out", default="benchmarks/out/ablations")
-    parser.add_argument("--launcher", choices=["local", "ray"], default="local")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--ray-address", default=None)
+    add_run_arguments(parser, preset="metaworld", out="benchmarks/out/ablations")
+    add_metaworld_arguments(parser)
     parser.add_argument("--autoencoder-from", default=None, help="saved MWM model for the transfer variants")
-    parser.add_argument("--eval-every", type=int, default=20_000)
-    parser.add_argument("--first-eval", type=int, default=10_000)
-    parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--fast-render", action="store_true")
-    parser.add_argument("--config", "-c", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--poll", type=float, default=30.0)
     args = parser.parse_args(argv)
     if TRANSFER & set(args.variants) and not args.autoencoder_from:
         parser.error("the transfer variants need --autoencoder-from MODEL.zip")
     specs = []
     for variant in args.variants:
         algo, overrides = VARIANTS[variant]
-        overrides = {**overrides, **parse_overrides(args.config)}
+        fields = metaworld_run_fields(args)
+        fields["overrides"] = {**overrides, **fields["overrides"]}  # --config wins over the variant
         if variant in TRANSFER:
-            overrides["autoencoder_from"] = args.autoencoder_from
+            fields["overrides"]["autoencoder_from"] = args.autoencoder_from
         try:
-            specs += metaworld_specs(
-                args.tasks,
-                args.seeds,
-                args.budget_scale,
-                algo=algo,
-                label=variant,
-                preset=args.preset,
-                device=args.device,
-                out=args.out,
-                eval_every=args.eval_every,
-                first_eval=args.first_eval,
-                eval_episodes=args.eval_episodes,
-                fast_render=args.fast_render,
-                overrides=overrides,
-                env_kwargs=parse_overrides(args.env_kwarg),
-            )
+            specs += metaworld_specs(args.tasks, args.seeds, args.budget_scale, algo=algo, label=variant, **fields)
         except ValueError as error:
             raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs: variants {args.variants} x tasks {args.tasks} x seeds {args.seeds}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_mwm.benchmarking import RunSpec, run_all, summarize
+from sb3_mwm.benchmarking import RunSpec, add_run_arguments, run_all, summarize
 from sb3_mwm.common.config import parse_overrides
 from sb3_mwm.envs import DMC_TASKS
 
@@ -21,15 +21,7 @@ def main(argv=None) -> None:
     parser.add_argument("--tasks", nargs="+", default=["WalkerWalk", "CheetahRun", "QuadrupedRun", "HopperHop"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--budget", type=int, default=500_000, help="env steps")
-    parser.add_argument("--preset", default="dmc")
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--out", default="benchmarks/out/dmc")
-    parser.add_argument("--launcher", choices=["local", "ray"], default="local")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--ray-address", default=None)
-    parser.add_argument("--eval-every", type=int, default=20_000)
-    parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("--config", "-c", action="append", default=[], metavar="KEY=VALUE")
+    add_run_arguments(parser, preset="dmc", out="benchmarks/out/dmc", eval_episodes=5)
     args = parser.parse_args(argv)
     unknown = sorted(set(args.tasks) - set(DMC_TASKS))
     if unknown:
@@ -52,7 +44,7 @@ def main(argv=None) -> None:
         for task in args.tasks
         for seed in args.seeds
     ]
-    results = run_all(specs, args.launcher, args.workers, args.ray_address)
+    results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
     print(summarize([r for r in results if r], args.out, metric="returns", reference=[]))
 
 

@@ -16,15 +16,17 @@ from __future__ import annotations
 import argparse
 
 from sb3_mwm.benchmarking import (
+    add_metaworld_arguments,
+    add_run_arguments,
     budget_groups,
     headline,
     load_reference,
+    metaworld_run_fields,
     metaworld_specs,
     per_task_scores,
     run_all,
     summarize,
 )
-from sb3_mwm.common.config import parse_overrides
 from sb3_mwm.envs import METAWORLD_TASKS
 
 
@@ -33,28 +35,10 @@ def parse_args(argv=None):
     parser.add_argument("--algo", choices=["mwm", "dreamerv2"], default="mwm")
     parser.add_argument("--tasks", nargs="+", default=list(METAWORLD_TASKS), help="task names, e.g. push reach")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
-    parser.add_argument("--budget-scale", type=float, default=1.0, help="fraction of the paper's budgets")
-    parser.add_argument("--preset", default="metaworld")
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--out", default="benchmarks/out/metaworld50")
-    parser.add_argument("--launcher", choices=["local", "ray"], default="local")
-    parser.add_argument("--workers", type=int, default=1, help="local worker processes (one env each)")
-    parser.add_argument("--ray-address", default=None)
-    parser.add_argument("--eval-every", type=int, default=20_000, help="env steps between evaluations")
-    parser.add_argument("--first-eval", type=int, default=10_000, help="env steps of the first evaluation")
-    parser.add_argument("--eval-episodes", type=int, default=10)
+    add_run_arguments(parser, preset="metaworld", out="benchmarks/out/metaworld50")
+    add_metaworld_arguments(parser)
     parser.add_argument("--checkpoint-every", type=int, default=5, help="evaluation points between checkpoints")
-    parser.add_argument("--fast-render", action="store_true", help="no shadows / multisampling (not the paper's look)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads per worker (0: default)")
-    parser.add_argument("--config", "-c", action="append", default=[], metavar="KEY=VALUE", help="any MWMConfig field")
-    parser.add_argument(
-        "--env-kwarg",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="extra env argument, e.g. episode_length=50 for quick checks (not the paper's protocol)",
-    )
-    parser.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
     parser.add_argument("--reference-only", action="store_true", help="aggregate the authors' curves; no training")
     return parser.parse_args(argv)
 
@@ -84,17 +68,9 @@ def main(argv=None) -> None:
             args.seeds,
             args.budget_scale,
             algo=args.algo,
-            preset=args.preset,
-            device=args.device,
-            out=args.out,
-            eval_every=args.eval_every,
-            first_eval=args.first_eval,
-            eval_episodes=args.eval_episodes,
             checkpoint_every=args.checkpoint_every,
-            fast_render=args.fast_render,
             threads=args.threads,
-            overrides=parse_overrides(args.config),
-            env_kwargs=parse_overrides(args.env_kwarg),
+            **metaworld_run_fields(args),
         )
     except ValueError as error:
         raise SystemExit(str(error)) from error

@@ -180,6 +180,52 @@ def metaworld_specs(tasks: list[str], seeds: list[int], budget_scale: float = 1.
     ]
 
 
+def add_run_arguments(parser, *, preset: str, out: str, eval_episodes: int = 10) -> None:
+    """The command-line arguments every benchmark script shares: where its runs execute, how they are
+    evaluated, and config overrides (``--config KEY=VALUE``)."""
+    parser.add_argument("--preset", default=preset)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--out", default=out)
+    parser.add_argument("--launcher", choices=["local", "ray"], default="local")
+    parser.add_argument("--workers", type=int, default=1, help="local worker processes (one env each)")
+    parser.add_argument("--ray-address", default=None)
+    parser.add_argument("--eval-every", type=int, default=20_000, help="env steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=eval_episodes)
+    parser.add_argument("--config", "-c", action="append", default=[], metavar="KEY=VALUE", help="any MWMConfig field")
+    parser.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
+
+
+def add_metaworld_arguments(parser) -> None:
+    """The Meta-World protocol's further arguments (used with :func:`metaworld_run_fields`)."""
+    parser.add_argument("--budget-scale", type=float, default=1.0, help="fraction of the paper's budgets")
+    parser.add_argument("--first-eval", type=int, default=10_000, help="env steps of the first evaluation")
+    parser.add_argument("--fast-render", action="store_true", help="no shadows / multisampling (not the paper's look)")
+    parser.add_argument(
+        "--env-kwarg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra env argument, e.g. episode_length=50 for quick checks (not the paper's protocol)",
+    )
+
+
+def metaworld_run_fields(args) -> dict:
+    """The :class:`RunSpec` fields that :func:`add_run_arguments` + :func:`add_metaworld_arguments` set."""
+    from sb3_mwm.common.config import parse_overrides
+
+    return {
+        "preset": args.preset,
+        "device": args.device,
+        "out": args.out,
+        "eval_every": args.eval_every,
+        "first_eval": args.first_eval,
+        "eval_episodes": args.eval_episodes,
+        "fast_render": args.fast_render,
+        "overrides": parse_overrides(args.config),
+        "env_kwargs": parse_overrides(args.env_kwarg),
+    }
+
+
 def _write_json(path: pathlib.Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, indent=1))
