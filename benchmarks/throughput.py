@@ -6,8 +6,8 @@
 
 Builds both agents on the same device through the real training path (the algorithm's
 ``_train_iteration``: replay sampling, one transfer per batch, the AE / world-model / actor-critic
-updates), fills the replay with synthetic 64x64 episodes, and times each component after a warm-up
-iteration (synchronising the device). Counts the FLOPs of one iteration with ``FlopCounterMode`` and
+updates), fills the replay with synthetic 64x64 episodes, warms up until the heap has stopped growing
+(:func:`warm_up`), and times each component (synchronising the device). Counts the FLOPs of one iteration with ``FlopCounterMode`` and
 measures the matmul ceiling (2048^2 in the dtype in use) to report the fraction of it reached.
 """
 
@@ -91,6 +91,27 @@ def update_hours_per_500k_env_steps(iteration_ms: float, config) -> float:
     return iterations * iteration_ms / 1000 / 3600
 
 
+def _minor_faults() -> int:
+    """Minor page faults of this process so far (a fresh page of heap the kernel had to zero-fill)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def warm_up(model, minimum: int, maximum: int, fault_tolerance: int = 4096) -> int:
+    """Run training iterations until the process's heap has stopped growing; returns how many ran.
+
+    The first iterations of a run are slower than the rest: the allocator's heap grows (on CPU each
+    new page is a page fault) until freed blocks can serve every request. Timing starts once an
+    iteration needed fewer than ``fault_tolerance`` new pages (16 MiB), after at least ``minimum``
+    and at most ``maximum`` iterations. A long run spends nearly all its time in that steady state.
+    """
+    for done in range(1, max(minimum, maximum, 1) + 1):
+        faults = _minor_faults()
+        model._train_iteration(defaultdict(float))
+        if done >= minimum and _minor_faults() - faults < fault_tolerance:
+            break
+    return done
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -118,16 +139,17 @@ def measure(algo: str, args) -> dict:
     device = model.device
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    for _ in range(args.warmup):
-        model._train_iteration(defaultdict(float))
+    warmup = warm_up(model, args.warmup, args.max_warmup)
     timings: dict[str, float] = defaultdict(float)
     _sync(device)
+    faults = _minor_faults()
     start = time.perf_counter()
     for _ in range(args.iterations):
         model._train_iteration(timings)
         model.policy.check_finite()  # as ``train`` does once per call: the updates' only sync
     _sync(device)
     iteration_ms = 1000 * (time.perf_counter() - start) / args.iterations
+    faults = (_minor_faults() - faults) / args.iterations
     with FlopCounterMode(display=False) as counter:
         model._train_iteration(defaultdict(float))
     tflop = counter.get_total_flops() / 1e12
@@ -146,6 +168,8 @@ def measure(algo: str, args) -> dict:
         "achieved_gflops": tflop * 1e3 / (iteration_ms / 1000),
         "fraction_of_ceiling": tflop * 1e3 / (iteration_ms / 1000) / ceiling,
         "peak_mem_mb": peak_mb,
+        "warmup_iterations": warmup,
+        "minor_faults_per_iteration": faults,
         "update_hours_per_500k_env_steps": update_hours_per_500k_env_steps(iteration_ms, model.config),
         "matmul_gflops": ceiling,
         "parameters": sum(p.numel() for p in model.policy.parameters()),
@@ -157,7 +181,13 @@ def main(argv=None) -> None:
     parser.add_argument("--algos", nargs="+", default=["mwm", "dreamerv2"], choices=["mwm", "dreamerv2"])
     parser.add_argument("--preset", default="metaworld")
     parser.add_argument("--iterations", type=int, default=3)
-    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--warmup", type=int, default=1, help="warm-up iterations at least")
+    parser.add_argument(
+        "--max-warmup",
+        type=int,
+        default=10,
+        help="warm-up iterations at most: warming goes on until an iteration grows the heap by < 16 MiB",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--amp", choices=list(AMP_DTYPES), default="none", help="fp16: CUDA only")
     parser.add_argument("--compile", action="store_true", help="torch.compile the update's modules")
@@ -185,13 +215,13 @@ def main(argv=None) -> None:
     }
     if "mwm" in results and "dreamerv2" in results:
         report["mwm_over_dreamerv2"] = results["mwm"]["iteration_ms"] / results["dreamerv2"]["iteration_ms"]
-    columns = ["iter ms", "ae ms", "wm ms", "ac ms", "TFLOP", "GFLOP/s", "of ceil", "MB"]
+    columns = ["iter ms", "ae ms", "wm ms", "ac ms", "TFLOP", "GFLOP/s", "of ceil", "MB", "warm-up"]
     print(f"{'':<10} " + " ".join(f"{c:>9}" for c in columns))
     for algo, r in results.items():
         values = [r["iteration_ms"], r["ae_ms"], r["wm_ms"], r["ac_ms"]]
         extra = [f"{r['tflop_per_iteration']:9.2f}", f"{r['achieved_gflops']:9.0f}", f"{r['fraction_of_ceiling']:9.2f}"]
         print(
-            f"{algo:<10} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra) + f" {r['peak_mem_mb']:9.0f}"
+            f"{algo:<10} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra) + f" {r['peak_mem_mb']:9.0f} {r['warmup_iterations']:9d}"
         )
     print(f"matmul ceiling ({args.amp if args.amp != 'none' else 'fp32'}): {first['matmul_gflops']:.0f} GFLOP/s")
     if "mwm_over_dreamerv2" in report:

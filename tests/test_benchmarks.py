@@ -138,6 +138,30 @@ def test_metaworld_specs_use_the_papers_budgets():
         metaworld_specs(["pusj"], [0])
 
 
+def test_throughput_warm_up_runs_until_the_heap_stops_growing(monkeypatch):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import throughput
+
+    class Model:
+        """Each iteration faults in the next count of pages."""
+
+        def __init__(self, pages):
+            self.pages, self.faults, self.iterations = list(pages), 0, 0
+
+        def _train_iteration(self, timings):
+            self.faults += self.pages[self.iterations]
+            self.iterations += 1
+
+    for pages, minimum, maximum, expected in [
+        ([500_000, 80_000, 100, 0, 0], 1, 10, 3),  # the third iteration grew the heap by < 16 MiB
+        ([100, 0, 0], 2, 10, 2),  # at least ``minimum``
+        ([500_000] * 5, 1, 4, 4),  # at most ``maximum``
+    ]:
+        model = Model(pages)
+        monkeypatch.setattr(throughput, "_minor_faults", lambda model=model: model.faults)
+        assert throughput.warm_up(model, minimum, maximum) == expected == model.iterations
+
+
 def test_throughput_benchmark_writes_its_table_and_json(tmp_path, capsys):
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import throughput
@@ -157,6 +181,8 @@ def test_throughput_benchmark_writes_its_table_and_json(tmp_path, capsys):
             500_000 / 2 / 2 * result["iteration_ms"] / 1000 / 3600  # tiny preset: an iteration every 2 steps
         )
     assert report["mwm"]["ae_ms"] > 0 and report["dreamerv2"]["ae_ms"] == 0
+    for algo in ("mwm", "dreamerv2"):
+        assert 1 <= report[algo]["warmup_iterations"] <= 10 and report[algo]["minor_faults_per_iteration"] >= 0
     assert report["mwm"]["tflop_per_iteration"] > report["dreamerv2"]["tflop_per_iteration"] * 0.5
     assert report["mwm_over_dreamerv2"] > 0 and "torch" in report["versions"] and report["matmul_gflops"] > 0
     assert "MWM / DreamerV2 iteration time" in capsys.readouterr().out

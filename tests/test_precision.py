@@ -73,3 +73,27 @@ def test_fp16_scales_the_losses_and_needs_cuda():
 
         with pytest.raises(ValueError, match="amp='fp16' needs a CUDA device"):
             MWM(PixelPointMass(), preset="tiny", amp="fp16", device="cpu")
+
+
+@pytest.mark.parametrize("tokens, width", [(66, 64), (17, 32)])
+def test_cpu_bf16_attention_matches_fp32_attention_and_its_gradients(tokens, width):
+    """Under CPU bf16 autocast, attention is two bf16 products and a softmax, not the fused kernel."""
+    from sb3_mwm.common.layers import Attention
+
+    torch.manual_seed(0)
+    attention = Attention(width, 4)
+    x = torch.randn(8, tokens, width, requires_grad=True)
+    grad_out = torch.randn(8, tokens, width)
+    reference = attention(x)
+    reference.backward(grad_out)
+    reference_grads = [x.grad.clone(), attention.qkv.weight.grad.clone()]
+    x.grad = None
+    attention.zero_grad()
+    with torch.autocast("cpu", torch.bfloat16):
+        out = attention(x)
+    assert out.dtype == torch.bfloat16
+    out.float().backward(grad_out)
+    # bf16 rounds to 8 bits of mantissa (0.4 %) at every product: a few percent of each tensor's scale.
+    assert (out.float() - reference).abs().max() < 0.03 * reference.abs().max()
+    for grad, ref in zip([x.grad, attention.qkv.weight.grad], reference_grads):
+        assert (grad - ref).abs().max() < 0.05 * ref.abs().max()

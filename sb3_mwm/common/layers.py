@@ -59,10 +59,14 @@ class Attention(nn.Module):
         # unbind, not qkv[0], qkv[1], qkv[2]: its backward is one stack instead of three zero-fill-and-copy.
         q, k, v = self.qkv(x).view(batch, tokens, 3, self.heads, dim // self.heads).permute(2, 0, 3, 1, 4).unbind(0)
         if q.device.type == "cpu" and q.dtype in (torch.bfloat16, torch.float16):
-            # CPU's reduced-precision flash-attention backward is 4x slower than its fp32 one (measured in
-            # benchmarks/results/throughput.md): attend in fp32, a precision gain at no cost.
-            with torch.autocast("cpu", enabled=False):  # autocast would cast the fp32 inputs back down
-                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float()).to(q.dtype)
+            # On CPU, for these short sequences (17-66 tokens), two batched bf16 products and a softmax
+            # are 1.3-1.5x faster than casting q, k, v to fp32 for the fp32 flash kernel, and the bf16
+            # flash kernel's backward is 4x slower still (benchmarks/results/throughput.md). The softmax
+            # accumulates in fp32; the probabilities are rounded to bf16 for the second product, as
+            # flash attention does on GPUs.
+            with torch.autocast("cpu", enabled=False):
+                scores = torch.matmul(q, k.transpose(-2, -1)) * q.shape[-1] ** -0.5
+                out = torch.matmul(torch.softmax(scores, -1), v)
         else:
             out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, N, D/heads)
         return self.proj(out.transpose(1, 2).reshape(batch, tokens, dim))
