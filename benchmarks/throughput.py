@@ -7,8 +7,9 @@
 Builds both agents on the same device through the real training path (the algorithm's
 ``_train_iteration``: replay sampling, one transfer per batch, the AE / world-model / actor-critic
 updates), fills the replay with synthetic 64x64 episodes, warms up until the heap has stopped growing
-(:func:`warm_up`), and times each component (synchronising the device). Counts the FLOPs of one iteration with ``FlopCounterMode`` and
-measures the matmul ceiling (2048^2 in the dtype in use) to report the fraction of it reached.
+(:func:`warm_up`), and times each component (synchronising the device). Counts the FLOPs of one
+iteration with ``FlopCounterMode`` and measures the matmul ceiling (2048^2 in the dtype in use) to
+report the fraction of it reached.
 """
 
 from __future__ import annotations
@@ -220,9 +221,8 @@ def main(argv=None) -> None:
     for algo, r in results.items():
         values = [r["iteration_ms"], r["ae_ms"], r["wm_ms"], r["ac_ms"]]
         extra = [f"{r['tflop_per_iteration']:9.2f}", f"{r['achieved_gflops']:9.0f}", f"{r['fraction_of_ceiling']:9.2f}"]
-        print(
-            f"{algo:<10} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra) + f" {r['peak_mem_mb']:9.0f} {r['warmup_iterations']:9d}"
-        )
+        extra += [f"{r['peak_mem_mb']:9.0f}", f"{r['warmup_iterations']:9d}"]
+        print(f"{algo:<10} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra))
     print(f"matmul ceiling ({args.amp if args.amp != 'none' else 'fp32'}): {first['matmul_gflops']:.0f} GFLOP/s")
     if "mwm_over_dreamerv2" in report:
         print(f"MWM / DreamerV2 iteration time: {report['mwm_over_dreamerv2']:.2f} (paper: 1.57)")
