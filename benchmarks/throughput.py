@@ -18,6 +18,7 @@ import argparse
 import json
 import pathlib
 import resource
+import statistics
 import time
 from collections import defaultdict
 
@@ -97,18 +98,20 @@ def _minor_faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
-def warm_up(model, minimum: int, maximum: int, fault_tolerance: int = 4096) -> int:
-    """Run training iterations until the process's heap has stopped growing; returns how many ran.
+def warm_up(models: list, minimum: int, maximum: int, fault_tolerance: int = 4096) -> int:
+    """Run rounds of one training iteration per model until the process's heap has stopped growing.
 
     The first iterations of a run are slower than the rest: the allocator's heap grows (on CPU each
-    new page is a page fault) until freed blocks can serve every request. Timing starts once an
-    iteration needed fewer than ``fault_tolerance`` new pages (16 MiB), after at least ``minimum``
-    and at most ``maximum`` iterations. A long run spends nearly all its time in that steady state.
+    new page is a page fault) until freed blocks can serve every request. Timing starts once a round
+    needed fewer than ``fault_tolerance`` new pages (16 MiB) per model, after at least ``minimum`` and
+    at most ``maximum`` rounds; returns the rounds run. A long run spends nearly all its time in that
+    steady state.
     """
     for done in range(1, max(minimum, maximum, 1) + 1):
         faults = _minor_faults()
-        model._train_iteration(defaultdict(float))
-        if done >= minimum and _minor_faults() - faults < fault_tolerance:
+        for model in models:
+            model._train_iteration(defaultdict(float))
+        if done >= minimum and _minor_faults() - faults < fault_tolerance * len(models):
             break
     return done
 
@@ -118,10 +121,10 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def measure(algo: str, args) -> dict:
-    """Timings, FLOPs and memory of one algorithm's training iteration."""
+def build(algo: str, amp: str, args):
+    """A paper-size (or ``--preset``) agent with a replay of synthetic episodes, ready to train."""
     algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[algo]
-    overrides = {"amp": args.amp}
+    overrides = {"amp": amp}
     if args.compile:
         overrides.update(compile=True, compile_mode=args.compile_mode)
     model = algorithm(
@@ -137,44 +140,100 @@ def measure(algo: str, args) -> dict:
     model.policy.set_training_mode(True)
     fill_replay(model, args.episodes, args.episode_length)
     model.ae_initialized = True
-    device = model.device
+    return model
+
+
+def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], dict]:
+    """Timings, FLOPs and memory of each (algorithm, amp) model's training iteration.
+
+    The models are timed in turn, one iteration each per round, and each round also measures the
+    matmul ceiling of every dtype in use: a machine whose speed drifts (a shared VM) then slows all of
+    them alike, so their ratios hold. Iteration times are medians over the rounds.
+    """
+    device = next(iter(runs.values())).device
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    warmup = warm_up(model, args.warmup, args.max_warmup)
-    timings: dict[str, float] = defaultdict(float)
-    _sync(device)
-    faults = _minor_faults()
-    start = time.perf_counter()
+    warmup = warm_up(list(runs.values()), args.warmup, args.max_warmup)
+    amps = sorted({amp for _, amp in runs})
+    per_iteration = {key: [] for key in runs}
+    parts = {key: defaultdict(float) for key in runs}
+    faults = dict.fromkeys(runs, 0)
+    ceilings = {amp: [] for amp in amps}
     for _ in range(args.iterations):
-        model._train_iteration(timings)
-        model.policy.check_finite()  # as ``train`` does once per call: the updates' only sync
-    _sync(device)
-    iteration_ms = 1000 * (time.perf_counter() - start) / args.iterations
-    faults = (_minor_faults() - faults) / args.iterations
-    with FlopCounterMode(display=False) as counter:
-        model._train_iteration(defaultdict(float))
-    tflop = counter.get_total_flops() / 1e12
-    if device.type == "cuda":
-        peak_mb = torch.cuda.max_memory_allocated(device) / 2**20
-    else:
-        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the process so far
-    dtype = AMP_DTYPES[args.amp] or torch.float32
-    ceiling = matmul_gflops(device, dtype)
-    return {
-        "iteration_ms": iteration_ms,
-        "ae_ms": timings.get("ae", 0.0) / args.iterations,
-        "wm_ms": timings["model"] / args.iterations,
-        "ac_ms": timings["behavior"] / args.iterations,
-        "tflop_per_iteration": tflop,
-        "achieved_gflops": tflop * 1e3 / (iteration_ms / 1000),
-        "fraction_of_ceiling": tflop * 1e3 / (iteration_ms / 1000) / ceiling,
-        "peak_mem_mb": peak_mb,
-        "warmup_iterations": warmup,
-        "minor_faults_per_iteration": faults,
-        "update_hours_per_500k_env_steps": update_hours_per_500k_env_steps(iteration_ms, model.config),
-        "matmul_gflops": ceiling,
-        "parameters": sum(p.numel() for p in model.policy.parameters()),
+        for key, model in runs.items():
+            _sync(device)
+            before, start = _minor_faults(), time.perf_counter()
+            model._train_iteration(parts[key])
+            model.policy.check_finite()  # as ``train`` does once per call: the updates' only sync
+            _sync(device)
+            per_iteration[key].append(1000 * (time.perf_counter() - start))
+            faults[key] += _minor_faults() - before
+        for amp in amps:
+            ceilings[amp].append(matmul_gflops(device, AMP_DTYPES[amp] or torch.float32))
+    results = {}
+    for key, model in runs.items():
+        with FlopCounterMode(display=False) as counter:
+            model._train_iteration(defaultdict(float))
+        tflop = counter.get_total_flops() / 1e12
+        iteration_ms = statistics.median(per_iteration[key])
+        ceiling = statistics.median(ceilings[key[1]])
+        results[key] = {
+            "iteration_ms": iteration_ms,
+            "iteration_ms_per_round": per_iteration[key],
+            "ae_ms": parts[key].get("ae", 0.0) / args.iterations,
+            "wm_ms": parts[key]["model"] / args.iterations,
+            "ac_ms": parts[key]["behavior"] / args.iterations,
+            "tflop_per_iteration": tflop,
+            "achieved_gflops": tflop * 1e3 / (iteration_ms / 1000),
+            "fraction_of_ceiling": tflop * 1e3 / (iteration_ms / 1000) / ceiling,
+            "peak_mem_mb": (
+                torch.cuda.max_memory_allocated(device) / 2**20
+                if device.type == "cuda"
+                else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the process so far
+            ),
+            "warmup_iterations": warmup,
+            "minor_faults_per_iteration": faults[key] / args.iterations,
+            "update_hours_per_500k_env_steps": update_hours_per_500k_env_steps(iteration_ms, model.config),
+            "matmul_gflops": ceiling,
+            "parameters": sum(p.numel() for p in model.policy.parameters()),
+        }
+    return results
+
+
+def _report(results: dict[str, dict], amp: str, args) -> dict:
+    first = results[args.algos[0]]
+    report = {
+        **results,
+        "device": args.device,
+        "matmul_gflops": first["matmul_gflops"],
+        "preset": args.preset,
+        "amp": amp,
+        "compile": args.compile,
+        "compile_mode": args.compile_mode if args.compile else None,
+        "tune_malloc": not args.no_tune_malloc,
+        "iterations": args.iterations,
     }
+    if "mwm" in results and "dreamerv2" in results:
+        report["mwm_over_dreamerv2"] = results["mwm"]["iteration_ms"] / results["dreamerv2"]["iteration_ms"]
+    return report
+
+
+def _print_table(report: dict, args) -> None:
+    amp = report["amp"]
+    columns = ["iter ms", "ae ms", "wm ms", "ac ms", "TFLOP", "GFLOP/s", "of ceil", "MB", "warm-up"]
+    print(f"{amp:<10} " + " ".join(f"{c:>9}" for c in columns))
+    for algo in args.algos:
+        r = report[algo]
+        values = [r["iteration_ms"], r["ae_ms"], r["wm_ms"], r["ac_ms"]]
+        extra = [f"{r['tflop_per_iteration']:9.2f}", f"{r['achieved_gflops']:9.0f}", f"{r['fraction_of_ceiling']:9.2f}"]
+        extra += [f"{r['peak_mem_mb']:9.0f}", f"{r['warmup_iterations']:9d}"]
+        print(f"{algo:<10} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra))
+    print(f"matmul ceiling ({amp if amp != 'none' else 'fp32'}): {report['matmul_gflops']:.0f} GFLOP/s")
+    if "mwm_over_dreamerv2" in report:
+        print(f"MWM / DreamerV2 iteration time: {report['mwm_over_dreamerv2']:.2f} (paper: 1.57)")
+    for algo in args.algos:
+        hours = report[algo]["update_hours_per_500k_env_steps"]
+        print(f"{algo}: {hours:.1f} h of updates per 500K env steps (paper, MWM on a GPU: 5.5 h in all)")
 
 
 def main(argv=None) -> None:
@@ -190,7 +249,13 @@ def main(argv=None) -> None:
         help="warm-up iterations at most: warming goes on until an iteration grows the heap by < 16 MiB",
     )
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--amp", choices=list(AMP_DTYPES), default="none", help="fp16: CUDA only")
+    parser.add_argument(
+        "--amp",
+        nargs="+",
+        choices=list(AMP_DTYPES),
+        default=["none"],
+        help="fp16: CUDA only; several (e.g. none bf16) are timed in turn in one process and compared",
+    )
     parser.add_argument("--compile", action="store_true", help="torch.compile the update's modules")
     parser.add_argument("--compile-mode", choices=COMPILE_MODES, default="default", help="reduce-overhead: CUDA graphs")
     parser.add_argument(
@@ -200,35 +265,28 @@ def main(argv=None) -> None:
     parser.add_argument("--episode-length", type=int, default=250)
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
-    results = {algo: measure(algo, args) for algo in args.algos}
-    first = results[args.algos[0]]
-    report = {
-        **results,
-        "device": args.device,
-        "matmul_gflops": first["matmul_gflops"],
-        "preset": args.preset,
-        "amp": args.amp,
-        "compile": args.compile,
-        "compile_mode": args.compile_mode if args.compile else None,
-        "tune_malloc": not args.no_tune_malloc,
-        "iterations": args.iterations,
-        **environment_record(args.device, args.preset),
-    }
-    if "mwm" in results and "dreamerv2" in results:
-        report["mwm_over_dreamerv2"] = results["mwm"]["iteration_ms"] / results["dreamerv2"]["iteration_ms"]
-    columns = ["iter ms", "ae ms", "wm ms", "ac ms", "TFLOP", "GFLOP/s", "of ceil", "MB", "warm-up"]
-    print(f"{'':<10} " + " ".join(f"{c:>9}" for c in columns))
-    for algo, r in results.items():
-        values = [r["iteration_ms"], r["ae_ms"], r["wm_ms"], r["ac_ms"]]
-        extra = [f"{r['tflop_per_iteration']:9.2f}", f"{r['achieved_gflops']:9.0f}", f"{r['fraction_of_ceiling']:9.2f}"]
-        extra += [f"{r['peak_mem_mb']:9.0f}", f"{r['warmup_iterations']:9d}"]
-        print(f"{algo:<10} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra))
-    print(f"matmul ceiling ({args.amp if args.amp != 'none' else 'fp32'}): {first['matmul_gflops']:.0f} GFLOP/s")
-    if "mwm_over_dreamerv2" in report:
-        print(f"MWM / DreamerV2 iteration time: {report['mwm_over_dreamerv2']:.2f} (paper: 1.57)")
-    for algo, r in results.items():
-        hours = r["update_hours_per_500k_env_steps"]
-        print(f"{algo}: {hours:.1f} h of updates per 500K env steps (paper, MWM on a GPU: 5.5 h in all)")
+    amps = list(dict.fromkeys(args.amp))
+    runs = {(algo, amp): build(algo, amp, args) for amp in amps for algo in args.algos}
+    results = measure(runs, args)
+    reports = {amp: _report({algo: results[algo, amp] for algo in args.algos}, amp, args) for amp in amps}
+    for report in reports.values():
+        _print_table(report, args)
+    if len(amps) == 1:
+        report = {**reports[amps[0]], **environment_record(args.device, args.preset)}
+    else:
+        # One process, rounds interleaved: the speed-ups are measured under the same machine conditions.
+        report = {"runs": reports, **environment_record(args.device, args.preset)}
+        if "none" in amps:
+            report["speedup_over_fp32"] = {
+                amp: {
+                    algo: results[algo, "none"]["iteration_ms"] / results[algo, amp]["iteration_ms"]
+                    for algo in args.algos
+                }
+                for amp in amps
+                if amp != "none"
+            }
+            for amp, speedups in report["speedup_over_fp32"].items():
+                print(f"{amp} over fp32: " + ", ".join(f"{algo} {x:.2f}x" for algo, x in speedups.items()))
     if args.json:
         pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.json).write_text(json.dumps(report, indent=1))

@@ -159,7 +159,7 @@ def test_throughput_warm_up_runs_until_the_heap_stops_growing(monkeypatch):
     ]:
         model = Model(pages)
         monkeypatch.setattr(throughput, "_minor_faults", lambda model=model: model.faults)
-        assert throughput.warm_up(model, minimum, maximum) == expected == model.iterations
+        assert throughput.warm_up([model], minimum, maximum) == expected == model.iterations
 
 
 def test_throughput_benchmark_writes_its_table_and_json(tmp_path, capsys):
@@ -183,6 +183,25 @@ def test_throughput_benchmark_writes_its_table_and_json(tmp_path, capsys):
     assert report["mwm"]["ae_ms"] > 0 and report["dreamerv2"]["ae_ms"] == 0
     for algo in ("mwm", "dreamerv2"):
         assert 1 <= report[algo]["warmup_iterations"] <= 10 and report[algo]["minor_faults_per_iteration"] >= 0
+        assert report[algo]["iteration_ms"] == report[algo]["iteration_ms_per_round"][0]
     assert report["mwm"]["tflop_per_iteration"] > report["dreamerv2"]["tflop_per_iteration"] * 0.5
     assert report["mwm_over_dreamerv2"] > 0 and "torch" in report["versions"] and report["matmul_gflops"] > 0
     assert "MWM / DreamerV2 iteration time" in capsys.readouterr().out
+
+
+def test_throughput_benchmark_compares_precisions_in_one_process(tmp_path, capsys):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import throughput
+
+    out = tmp_path / "throughput.json"
+    throughput.main(
+        ["--preset", "tiny", "--algos", "mwm", "--amp", "none", "bf16", "--iterations", "2", "--episodes", "2"]
+        + ["--episode-length", "40", "--json", str(out)]
+    )
+    report = json.loads(out.read_text())
+    assert set(report["runs"]) == {"none", "bf16"} and report["runs"]["bf16"]["amp"] == "bf16"
+    fp32, bf16 = report["runs"]["none"]["mwm"], report["runs"]["bf16"]["mwm"]
+    assert len(fp32["iteration_ms_per_round"]) == len(bf16["iteration_ms_per_round"]) == 2
+    assert report["speedup_over_fp32"]["bf16"]["mwm"] == pytest.approx(fp32["iteration_ms"] / bf16["iteration_ms"])
+    assert "bf16 over fp32: mwm" in capsys.readouterr().out
+    assert "torch" in report["versions"]
