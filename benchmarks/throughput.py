@@ -1,8 +1,8 @@
 """Training throughput of MWM and DreamerV2 side by side, against the device's matmul ceiling.
 
     python benchmarks/throughput.py --algos mwm dreamerv2 --preset metaworld --iterations 3 --device cpu \\
-        [--amp none|bf16|fp16] [--compile [--compile-mode reduce-overhead]] [--no-tune-malloc] \\
-        --json benchmarks/results/throughput_cpu_fp32.json
+        [--amp none bf16 fp16] [--compile [--compile-mode reduce-overhead]] [--no-tune-malloc] \\
+        --json benchmarks/results/throughput_cpu_fp32_bf16.json
 
 Builds both agents on the same device through the real training path (the algorithm's
 ``_train_iteration``: replay sampling, one transfer per batch, the AE / world-model / actor-critic
