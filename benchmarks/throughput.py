@@ -241,12 +241,12 @@ def main(argv=None) -> None:
     parser.add_argument("--algos", nargs="+", default=["mwm", "dreamerv2"], choices=["mwm", "dreamerv2"])
     parser.add_argument("--preset", default="metaworld")
     parser.add_argument("--iterations", type=int, default=3)
-    parser.add_argument("--warmup", type=int, default=1, help="warm-up iterations at least")
+    parser.add_argument("--warmup", type=int, default=1, help="warm-up rounds (one iteration per model) at least")
     parser.add_argument(
         "--max-warmup",
         type=int,
         default=10,
-        help="warm-up iterations at most: warming goes on until an iteration grows the heap by < 16 MiB",
+        help="warm-up rounds at most: warming goes on until a round grows the heap by < 16 MiB per model",
     )
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
