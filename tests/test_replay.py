@@ -113,9 +113,10 @@ def test_sample_frames():
     assert frames.shape == (32, 3, 64, 64) and frames.dtype == np.uint8 and rewards.shape == (32,)
 
 
-def test_memory_estimate_checked_before_allocation():
+@pytest.mark.parametrize("storage", ["memory", "device"])
+def test_memory_estimate_checked_before_allocation(storage):
     with pytest.raises(MemoryError, match="replay_storage='disk'"):
-        SequenceReplayBuffer(10**9, OBS, ACT, storage="memory")
+        SequenceReplayBuffer(10**9, OBS, ACT, storage=storage, device="cpu")
 
 
 def test_disk_storage_round_trips(tmp_path):

@@ -153,7 +153,7 @@ class SequenceReplayBuffer:
             return storage
         available = available_memory()
         fits = self.nbytes <= 0.9 * available
-        if storage == "memory" and not fits:
+        if storage in ("memory", "device") and not fits:  # a CPU "device" replay is host memory too
             raise MemoryError(
                 f"A replay of {self.buffer_size:,} steps of {self.obs_shape} uint8 frames needs "
                 f"{self.nbytes / 2**30:.1f} GiB but only {available / 2**30:.1f} GiB of memory is available: "
