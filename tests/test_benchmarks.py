@@ -138,10 +138,16 @@ def test_metaworld_specs_use_the_papers_budgets():
         metaworld_specs(["pusj"], [0])
 
 
-def test_throughput_warm_up_runs_until_the_heap_stops_growing(monkeypatch):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
+@pytest.fixture
+def throughput(monkeypatch):
+    """``benchmarks/throughput.py`` as a module."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     import throughput
 
+    return throughput
+
+
+def test_throughput_warm_up_runs_until_the_heap_stops_growing(throughput, monkeypatch):
     class Model:
         """Each iteration faults in the next count of pages."""
 
@@ -162,10 +168,7 @@ def test_throughput_warm_up_runs_until_the_heap_stops_growing(monkeypatch):
         assert throughput.warm_up([model], minimum, maximum) == expected == model.iterations
 
 
-def test_throughput_benchmark_writes_its_table_and_json(tmp_path, capsys):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import throughput
-
+def test_throughput_benchmark_writes_its_table_and_json(throughput, tmp_path, capsys):
     out = tmp_path / "throughput.json"
     throughput.main(
         ["--preset", "tiny", "--iterations", "1", "--episodes", "2", "--episode-length", "40", "--json", str(out)]
@@ -189,10 +192,7 @@ def test_throughput_benchmark_writes_its_table_and_json(tmp_path, capsys):
     assert "MWM / DreamerV2 iteration time" in capsys.readouterr().out
 
 
-def test_throughput_benchmark_compares_precisions_in_one_process(tmp_path, capsys):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import throughput
-
+def test_throughput_benchmark_compares_precisions_in_one_process(throughput, tmp_path, capsys):
     out = tmp_path / "throughput.json"
     throughput.main(
         ["--preset", "tiny", "--algos", "mwm", "--amp", "none", "bf16", "--iterations", "2", "--episodes", "2"]
