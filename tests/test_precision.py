@@ -97,3 +97,51 @@ def test_cpu_bf16_attention_matches_fp32_attention_and_its_gradients(tokens, wid
     assert (out.float() - reference).abs().max() < 0.03 * reference.abs().max()
     for grad, ref in zip([x.grad, attention.qkv.weight.grad], reference_grads):
         assert (grad - ref).abs().max() < 0.05 * ref.abs().max()
+
+
+@pytest.mark.parametrize("amp", [None, torch.bfloat16], ids=["fp32", "bf16"])
+def test_fused_cpu_inference_vit_matches_the_eager_blocks(amp, monkeypatch):
+    """Without gradients on CPU, the ViT runs on oneDNN's fused linear ops: same outputs, same dtype."""
+    from sb3_mwm.common import layers
+    from sb3_mwm.common.layers import ViT, _onednn_linear_works
+
+    if not _onednn_linear_works(amp or torch.float32):
+        pytest.skip("this torch build has no oneDNN fused linear ops")
+    torch.manual_seed(0)
+    vit = ViT(64, 2, 4)
+    x = torch.randn(6, 17, 64)
+    calls = []
+    fused_block = layers._fused_block
+    monkeypatch.setattr(layers, "_fused_block", lambda *args: calls.append(1) or fused_block(*args))
+    with torch.autocast("cpu", torch.bfloat16, enabled=amp is not None):
+        vit(x)
+        assert not calls  # gradients on: the eager blocks
+        with torch.no_grad():
+            fused = vit(x)
+            assert len(calls) == 2  # one per block
+            vit.fused_inference = False
+            eager = vit(x)
+    assert len(calls) == 2
+    assert fused.dtype == eager.dtype == torch.float32
+    # fp32: the same products in another summation order; bf16: GELU before rounding, not after.
+    tolerance = 1e-5 if amp is None else 0.02
+    assert (fused - eager).abs().max() < tolerance * eager.abs().max()
+
+
+def test_channels_last_stem_input_computes_the_nchw_features():
+    """The AE stem and DreamerV2's CNN take channels-last input; the tokens and embeddings are unchanged."""
+    from sb3_mwm.dreamerv2.networks import ConvEncoder
+    from sb3_mwm.mwm.autoencoder import MaskedAutoencoder
+
+    torch.manual_seed(0)
+    config = tiny_config()
+    autoencoder = MaskedAutoencoder(config)
+    frames = torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8)
+    with torch.no_grad():
+        nchw = autoencoder.stem(autoencoder.normalize(frames)).flatten(2).transpose(1, 2) + autoencoder.pos
+        tokens = autoencoder.encoder(torch.cat([autoencoder.cls_token.expand(4, -1, -1), nchw], 1))
+        torch.testing.assert_close(autoencoder.features(frames), tokens, rtol=1e-5, atol=1e-5)
+        encoder = ConvEncoder(tiny_config(cnn_depth=4))
+        images = torch.rand(2, 3, 3, 64, 64) - 0.5
+        expected = encoder.net(images.flatten(0, 1)).flatten(1).view(2, 3, -1)
+        torch.testing.assert_close(encoder(images), expected, rtol=1e-5, atol=1e-5)

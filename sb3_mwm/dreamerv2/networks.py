@@ -32,7 +32,11 @@ class ConvEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         lead = images.shape[:-3]
-        return self.net(images.reshape(-1, *images.shape[-3:])).reshape(*lead, self.out_dim)
+        # Channels-last input: oneDNN's native layout on CPU, the forward + backward ~9 % (fp32) to ~13 %
+        # (bf16) faster at the paper's batch; the weights keep their layout. The transposed-conv decoder
+        # stays NCHW: channels-last made its fp32 backward slower (benchmarks/results/throughput.md).
+        images = images.reshape(-1, *images.shape[-3:]).contiguous(memory_format=torch.channels_last)
+        return self.net(images).reshape(*lead, self.out_dim)  # flattened in (C, H, W) order, as before
 
 
 class ConvDecoder(nn.Module):

@@ -91,6 +91,11 @@ class MaskedAutoencoder(nn.Module):
 
     def encode(self, frames: torch.Tensor, mask_ratio: float = 0.0) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(B, C, H, W) frames -> ((B, 1 + kept, D) tokens with CLS first, kept-token indices or None)."""
+        # Channels-last input makes the convs run in oneDNN's native layout on CPU (the stem's forward +
+        # backward 17-40 % faster, benchmarks/results/throughput.md) and the (B, P, D) tokens come out
+        # contiguous. The weights keep their layout (checkpoints and optimiser states are unchanged);
+        # uint8 is the cheapest tensor to reorder.
+        frames = frames.contiguous(memory_format=torch.channels_last)
         x = self.stem(self.normalize(frames)).flatten(2).transpose(1, 2) + self.pos  # (B, P, D)
         ids_keep = None
         if mask_ratio > 0:
