@@ -26,11 +26,32 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, register_flop_formula
 
 from sb3_mwm import MWM, DreamerV2
 from sb3_mwm.benchmarking import environment_record
 from sb3_mwm.common.policies import AMP_DTYPES, COMPILE_MODES
+
+
+def _register_onednn_linear_flops() -> None:
+    """Teach ``FlopCounterMode`` the oneDNN linear ops of the fused CPU inference ViT (it skips unknown ops)."""
+    from torch.utils.flop_counter import flop_registry
+
+    packet = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
+    if packet is None or packet in flop_registry:
+        return
+
+    @register_flop_formula(packet)
+    def _linear_pointwise_flop(x_shape, second, third, *args, out_shape=None, **kwargs) -> int:
+        # (X, W, B, attr, ...) or, for the ``binary`` overload, (X, other, W, B, attr).
+        weight = third if third is not None and len(third) == 2 else second
+        rows = 1
+        for size in x_shape[:-1]:
+            rows *= size
+        return 2 * rows * weight[0] * weight[1]
+
+
+_register_onednn_linear_flops()
 
 ACTION_REPEAT = 2  # env steps per policy step in every suite's protocol (SPEC)
 

@@ -9,6 +9,7 @@ import sys
 import time
 
 import pytest
+import torch
 
 from sb3_mwm.benchmarking import RunSpec, budget_groups, headline, load_reference, per_task_scores, run_one
 
@@ -205,3 +206,21 @@ def test_throughput_benchmark_compares_precisions_in_one_process(throughput, tmp
     assert report["speedup_over_fp32"]["bf16"]["mwm"] == pytest.approx(fp32["iteration_ms"] / bf16["iteration_ms"])
     assert "bf16 over fp32: mwm" in capsys.readouterr().out
     assert "torch" in report["versions"]
+
+
+def test_throughput_counts_the_fused_inference_vits_flops(throughput):
+    """FlopCounterMode skips ops it has no formula for: the fused oneDNN ViT must count as the eager one."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from sb3_mwm.common.layers import ViT
+
+    vit = ViT(32, 2, 2)
+    x = torch.randn(3, 17, 32)
+    counts = []
+    for fused in (True, False):
+        vit.fused_inference = fused
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            vit(x)
+        counts.append(counter.get_total_flops())
+    linear = 2 * 3 * 17 * 2 * (32 * 96 + 32 * 32 + 2 * 32 * 128)  # qkv, proj, fc1, fc2 in 2 blocks
+    assert counts[0] == counts[1] >= linear  # (torch 2.13 counts no CPU flash attention: == linear)
