@@ -217,6 +217,8 @@ def test_throughput_counts_the_fused_inference_vits_flops(throughput):
     vit = ViT(32, 2, 2)
     x = torch.randn(3, 17, 32)
     counts = []
+    with torch.no_grad():
+        vit(x)  # the first fused call probes oneDNN once (96 FLOPs of its own)
     for fused in (True, False):
         vit.fused_inference = fused
         with torch.no_grad(), FlopCounterMode(display=False) as counter:
