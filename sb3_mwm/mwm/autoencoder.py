@@ -92,7 +92,7 @@ class MaskedAutoencoder(nn.Module):
     def encode(self, frames: torch.Tensor, mask_ratio: float = 0.0) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(B, C, H, W) frames -> ((B, 1 + kept, D) tokens with CLS first, kept-token indices or None)."""
         # Channels-last input makes the convs run in oneDNN's native layout on CPU (the stem's forward +
-        # backward 17-40 % faster, benchmarks/results/throughput.md) and the (B, P, D) tokens come out
+        # backward 17-35 % faster, benchmarks/results/throughput.md) and the (B, P, D) tokens come out
         # contiguous. The weights keep their layout (checkpoints and optimiser states are unchanged);
         # uint8 is the cheapest tensor to reorder.
         frames = frames.contiguous(memory_format=torch.channels_last)
