@@ -105,8 +105,8 @@ class ViT(nn.Module):
 
     Without gradients on CPU (MWM's feature pass over the world-model batch, acting), the blocks run
     through oneDNN linear layers with the bias, GELU and residual add fused into the products: the
-    same function, 9-15 % faster per block, since fewer passes over the (tokens x 4D) activations are
-    made. ``fused_inference = False`` turns this off.
+    same function, 9 % (fp32) to 15-18 % (bf16) faster per block, since fewer passes over the
+    (tokens x 4D) activations are made. ``fused_inference = False`` turns this off.
     """
 
     def __init__(self, dim: int, depth: int, heads: int, mlp_ratio: float = 4.0):
@@ -172,6 +172,7 @@ def _linear_add(x: torch.Tensor, layer: nn.Linear, residual: torch.Tensor, dtype
     """residual + layer(x), the addition fused into the product where the dtypes agree."""
     if residual.dtype == dtype:
         bias = None if layer.bias is None else layer.bias.to(dtype)
+        residual = residual.contiguous()
         return torch.ops.mkldnn._linear_pointwise.binary(x.to(dtype), residual, layer.weight.to(dtype), bias, "add")
     return residual + _linear(x, layer, dtype)  # bf16 products, an fp32 residual stream (as under autocast)
 
