@@ -29,6 +29,22 @@ def test_cnn_shapes_and_image_scale():
     assert decoder(feature).shape == (2, 3, 3, 64, 64) and decoder.loss(feature, images).shape == (2, 3)
 
 
+def test_decoder_first_layer_as_a_product_is_the_transposed_conv():
+    """The first transposed conv (of a 1x1 input) runs as one product: same outputs and gradients."""
+    torch.manual_seed(0)
+    config = get_config("tiny")
+    decoder = ConvDecoder(config.feature_size, config)
+    feature = torch.randn(5, config.feature_size, requires_grad=True)
+    first = decoder.net[0]
+    images = decoder(feature).view(5, 3, 64, 64)
+    reference = decoder.net(decoder.dense(feature).view(5, -1, 1, 1))  # nn.ConvTranspose2d itself
+    torch.testing.assert_close(images, reference, rtol=1e-5, atol=1e-6)
+    grad = torch.randn_like(reference)
+    inputs = [feature, first.weight, first.bias]
+    for got, want in zip(torch.autograd.grad(images, inputs, grad), torch.autograd.grad(reference, inputs, grad)):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+
+
 def test_paper_size_matches_the_paper():
     policy = DreamerV2Policy(OBS_SPACE, ACTION_SPACE, config=get_config("metaworld", **DREAMERV2_OVERRIDES))
     counts = parameter_counts(policy)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sb3_mwm.common.config import MWMConfig
@@ -62,8 +63,15 @@ class ConvDecoder(nn.Module):
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
         """(..., F) -> (..., 3, 64, 64) mean images in the [-0.5, 0.5] scale."""
         lead = feature.shape[:-1]
-        x = self.dense(feature.reshape(-1, feature.shape[-1])).view(-1, 32 * self.depth, 1, 1)
-        return self.net(x).view(*lead, 3, 64, 64)
+        x = self.dense(feature.reshape(-1, feature.shape[-1]))  # (N, 32 * depth): a 1x1 "image"
+        first = self.net[0]
+        # The first transposed conv sees a 1x1 input, so it is exactly a dense layer to (C, 5, 5): one
+        # product with the same weights, ~10x faster on CPU than oneDNN's transposed conv of a 1x1
+        # input (forward + backward 3.2 s -> 0.3 s at the paper's batch; throughput.md).
+        channels, kernel = first.out_channels, first.kernel_size
+        bias = first.bias.repeat_interleave(kernel[0] * kernel[1])  # (C * k * k,), channel-major as the weight
+        x = F.linear(x, first.weight.flatten(1).t(), bias).view(-1, channels, *kernel)
+        return self.net[1:](x).view(*lead, 3, 64, 64)
 
     def loss(self, feature: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """(B, T) negative log-likelihoods (up to a constant) of the (B, T, C, H, W) target images."""
