@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import resource
 import statistics
@@ -45,10 +46,7 @@ def _register_onednn_linear_flops() -> None:
     def _linear_pointwise_flop(x_shape, second, third, *args, out_shape=None, **kwargs) -> int:
         # (X, W, B, attr, ...) or, for the ``binary`` overload, (X, other, W, B, attr).
         weight = third if third is not None and len(third) == 2 else second
-        rows = 1
-        for size in x_shape[:-1]:
-            rows *= size
-        return 2 * rows * weight[0] * weight[1]
+        return 2 * math.prod(x_shape[:-1]) * weight[0] * weight[1]
 
 
 _register_onednn_linear_flops()

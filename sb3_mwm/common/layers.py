@@ -160,20 +160,23 @@ def _onednn_linear_works(dtype: torch.dtype) -> bool:
     return _ONEDNN_LINEAR[dtype]
 
 
+def _weights(layer: nn.Linear, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The layer's weight and bias in ``dtype`` (as autocast casts them)."""
+    return layer.weight.to(dtype), None if layer.bias is None else layer.bias.to(dtype)
+
+
 def _linear(
     x: torch.Tensor, layer: nn.Linear, dtype: torch.dtype, attr: str = "none", algorithm: str = ""
 ) -> torch.Tensor:
     """layer(x) computed in ``dtype`` on oneDNN, ``attr`` (``"gelu"``) applied to the accumulator."""
-    bias = None if layer.bias is None else layer.bias.to(dtype)
-    return torch.ops.mkldnn._linear_pointwise(x.to(dtype), layer.weight.to(dtype), bias, attr, [], algorithm)
+    return torch.ops.mkldnn._linear_pointwise(x.to(dtype), *_weights(layer, dtype), attr, [], algorithm)
 
 
 def _linear_add(x: torch.Tensor, layer: nn.Linear, residual: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """residual + layer(x), the addition fused into the product where the dtypes agree."""
     if residual.dtype == dtype:
-        bias = None if layer.bias is None else layer.bias.to(dtype)
-        residual = residual.contiguous()
-        return torch.ops.mkldnn._linear_pointwise.binary(x.to(dtype), residual, layer.weight.to(dtype), bias, "add")
+        weight, bias = _weights(layer, dtype)
+        return torch.ops.mkldnn._linear_pointwise.binary(x.to(dtype), residual.contiguous(), weight, bias, "add")
     return residual + _linear(x, layer, dtype)  # bf16 products, an fp32 residual stream (as under autocast)
 
 
