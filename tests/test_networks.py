@@ -117,6 +117,58 @@ def test_is_first_resets_the_state():
     assert torch.allclose(reset["deter"], fresh["deter"])
 
 
+def _rssm_gradients(rssm: RSSM, deferred: bool, amp: bool) -> tuple[dict, torch.Tensor, torch.Tensor]:
+    torch.manual_seed(1)
+    embed = torch.randn(6, 9, 24, requires_grad=True)
+    action, is_first = torch.randn(6, 9, 4), torch.zeros(6, 9)
+    is_first[:, 0], is_first[2, 4] = 1, 1
+    rssm.deferred_weight_grads = deferred
+    rssm.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+        post, prior = rssm.observe(embed, action, is_first)
+        imagined = rssm.imagine(torch.randn(6, 3, 4), {k: v[:, -1] for k, v in post.items()})
+        loss = (rssm.feature(post).float() ** 2).mean() + prior["logits"].float().logsumexp(-1).mean()
+        loss = loss + (rssm.feature(imagined).float() ** 2).mean()
+    loss.backward()
+    return {n: p.grad.clone() for n, p in rssm.named_parameters()}, embed.grad, loss.detach()
+
+
+def test_rssm_deferred_weight_gradients_equal_per_step_gradients():
+    """One weight-gradient product per loop gives autograd's per-step sum (fp32: to rounding)."""
+    torch.manual_seed(0)
+    rssm = RSSM(24, 4, deter=32, hidden=16, stoch=4, classes=5, img_in_activation=True)
+    reference, embed_grad, loss = _rssm_gradients(rssm, deferred=False, amp=False)
+    deferred, deferred_embed_grad, deferred_loss = _rssm_gradients(rssm, deferred=True, amp=False)
+    assert torch.equal(loss, deferred_loss) and torch.equal(embed_grad, deferred_embed_grad)
+    for name, grad in reference.items():
+        assert grad.abs().sum() > 0, name
+        torch.testing.assert_close(deferred[name], grad, rtol=1e-5, atol=1e-7, msg=name)
+    # bf16 autocast: the same forward (losses equal); the weight gradients differ by bf16 rounding only,
+    # since the deferred sum over steps is accumulated inside one GEMM instead of step by step in bf16.
+    bf16, _, bf16_loss = _rssm_gradients(rssm, deferred=False, amp=True)
+    bf16_deferred, _, bf16_deferred_loss = _rssm_gradients(rssm, deferred=True, amp=True)
+    assert torch.equal(bf16_loss, bf16_deferred_loss)
+    for name, grad in bf16.items():
+        assert ((bf16_deferred[name] - grad).norm() / grad.norm()).item() < 0.02, name
+
+
+def test_rssm_loop_layers_keep_no_graph_when_frozen_or_without_grad():
+    rssm = RSSM(24, 4, deter=32, hidden=16, stoch=4, classes=5)
+    with torch.no_grad():
+        assert all(layer.token is None for layer in rssm.loop_layers("cpu").values())
+    rssm.requires_grad_(False)
+    layers = rssm.loop_layers("cpu")
+    assert all(layer.token is None for layer in layers.values())
+    state = rssm.initial(3, "cpu")
+    action = torch.randn(3, 4, requires_grad=True)
+    # Frozen weights: activations still carry gradients (the actor's dynamics backprop).
+    rssm.img_step(state, action, layers=layers)["deter"].sum().backward()
+    assert action.grad is not None and action.grad.abs().sum() > 0
+    assert all(p.grad is None for p in rssm.parameters())
+    rssm.deferred_weight_grads = False
+    assert rssm.loop_layers("cpu")["gru"] is rssm.gru.layer
+
+
 def test_lambda_return_hand_computed():
     reward = torch.tensor([1.0, 2.0, 3.0])
     value = torch.tensor([10.0, 20.0, 30.0])

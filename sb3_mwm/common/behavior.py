@@ -119,10 +119,11 @@ class ActorCritic(nn.Module):
         features = [world_model.rssm.feature(state)]
         actions = [features[0].new_zeros(features[0].shape[0], self.action_dim)]
         entropies = []
+        layers = world_model.rssm.loop_layers(features[0].device.type)
         for _ in range(horizon):
             policy = self.actor(features[-1].detach())  # the policy sees sg(features): eq. 12
             action = policy.rsample()
-            state = world_model.rssm.img_step(state, action)
+            state = world_model.rssm.img_step(state, action, layers=layers)
             features.append(world_model.rssm.feature(state))
             actions.append(action)
             entropies.append(policy.entropy())

@@ -70,6 +70,8 @@ class DreamerPolicy(BasePolicy):
         from sb3_mwm.common.rssm import LayerNormGRUCell
 
         torch._dynamo.config.suppress_errors = True  # fall back to eager instead of failing the update
+        # Dynamo cannot trace StepwiseLinear's backward-time bookkeeping: the compiled GRU runs its own layer.
+        self.world_model.rssm.deferred_weight_grads = False
         hot = (ViT, MLP, LayerNormGRUCell, *self.compiled_module_types())
         for module in self.modules():
             if isinstance(module, hot):

@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from sb3_mwm.common.deferred import StepwiseLinear
 from sb3_mwm.common.distributions import categorical_kl, one_hot_mode, sample_one_hot_straight_through
 from sb3_mwm.common.layers import init_dense
 
 # A model state is a dict of tensors: deter (..., deter), stoch (..., S*K) one-hot, logits (..., S, K).
 State = dict[str, torch.Tensor]
+# The RSSM's dense layers by name, as modules or as :class:`StepwiseLinear` for one loop.
+Dense = dict[str, Callable[[torch.Tensor], torch.Tensor]]
 
 
 class LayerNormGRUCell(nn.Module):
@@ -21,8 +27,11 @@ class LayerNormGRUCell(nn.Module):
         self.layer = init_dense(nn.Linear(in_dim + size, 3 * size, bias=False))
         self.norm = nn.LayerNorm(3 * size, eps=1e-3)
 
-    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        parts = self.norm(self.layer(torch.cat([x, h], -1)))
+    def forward(
+        self, x: torch.Tensor, h: torch.Tensor, layer: Callable[[torch.Tensor], torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """Next state from input ``x`` and state ``h``; ``layer`` stands in for ``self.layer`` (a loop's)."""
+        parts = self.norm((layer or self.layer)(torch.cat([x, h], -1)))
         reset, cand, update = parts.split(self.size, -1)
         cand = torch.tanh(torch.sigmoid(reset) * cand)
         update = torch.sigmoid(update + self.update_bias)
@@ -43,6 +52,10 @@ class RSSM(nn.Module):
     :param stoch: number S of categorical variables.
     :param classes: classes K per variable.
     :param img_in_activation: ELU after the prior's input layer (DreamerV2: yes; MWM's code: no).
+
+    ``observe`` and ``imagine`` run the dense layers as :class:`StepwiseLinear` (one weight-gradient
+    product per loop instead of one per step, weights cast once under autocast);
+    ``deferred_weight_grads = False`` (set when compiling) runs the modules themselves.
     """
 
     def __init__(
@@ -64,6 +77,28 @@ class RSSM(nn.Module):
         self.prior_logits = init_dense(nn.Linear(hidden, stoch * classes))
         self.obs_out = nn.Sequential(init_dense(nn.Linear(deter + embed_dim, hidden)), nn.ELU())
         self.post_logits = init_dense(nn.Linear(hidden, stoch * classes))
+        self.deferred_weight_grads = True
+
+    def dense_layers(self) -> Dense:
+        """The dense layers by name, as the modules themselves."""
+        return {
+            "img_in": self.img_in,
+            "gru": self.gru.layer,
+            "img_out": self.img_out[0],
+            "prior_logits": self.prior_logits,
+            "obs_out": self.obs_out[0],
+            "post_logits": self.post_logits,
+        }
+
+    def loop_layers(self, device_type: str) -> Dense:
+        """The dense layers for one loop over time steps: :class:`StepwiseLinear` unless turned off.
+
+        Build them just before the loop (after any optimiser step) and pass them to every step.
+        """
+        layers = self.dense_layers()
+        if not self.deferred_weight_grads:
+            return layers
+        return {name: StepwiseLinear(layer, device_type) for name, layer in layers.items()}
 
     @property
     def feature_size(self) -> int:
@@ -87,11 +122,15 @@ class RSSM(nn.Module):
         one_hot = sample_one_hot_straight_through(logits) if sample else one_hot_mode(logits)
         return logits, one_hot.flatten(-2)
 
-    def img_step(self, state: State, action: torch.Tensor, sample: bool = True) -> State:
-        """Prior step: (B, ...) state and (B, A) action -> next (B, ...) state."""
-        x = self.img_in_act(self.img_in(torch.cat([state["stoch"], action], -1)))
-        deter = self.gru(x, state["deter"])
-        logits, stoch = self._stochastic(self.prior_logits(self.img_out(deter)), sample)
+    def img_step(self, state: State, action: torch.Tensor, sample: bool = True, layers: Dense | None = None) -> State:
+        """Prior step: (B, ...) state and (B, A) action -> next (B, ...) state.
+
+        ``layers``: a loop's :meth:`loop_layers` (default: the modules).
+        """
+        layers = layers or self.dense_layers()
+        x = self.img_in_act(layers["img_in"](torch.cat([state["stoch"], action], -1)))
+        deter = self.gru(x, state["deter"], layers["gru"])
+        logits, stoch = self._stochastic(layers["prior_logits"](F.elu(layers["img_out"](deter))), sample)
         return {"deter": deter, "stoch": stoch, "logits": logits}
 
     def obs_step(
@@ -101,12 +140,15 @@ class RSSM(nn.Module):
         embed: torch.Tensor,
         is_first: torch.Tensor,
         sample: bool = True,
+        layers: Dense | None = None,
     ) -> tuple[State, State]:
-        """Posterior step: returns (posterior, prior), each a (B, ...) state."""
+        """Posterior step: returns (posterior, prior), each a (B, ...) state (``layers`` as in img_step)."""
+        layers = layers or self.dense_layers()
         keep = (1.0 - is_first.to(action.dtype)).unsqueeze(-1)  # (B, 1): zero the state at episode starts
         state = {key: value * (keep if value.ndim == 2 else keep.unsqueeze(-1)) for key, value in state.items()}
-        prior = self.img_step(state, action * keep, sample)
-        logits, stoch = self._stochastic(self.post_logits(self.obs_out(torch.cat([prior["deter"], embed], -1))), sample)
+        prior = self.img_step(state, action * keep, sample, layers)
+        hidden = F.elu(layers["obs_out"](torch.cat([prior["deter"], embed], -1)))
+        logits, stoch = self._stochastic(layers["post_logits"](hidden), sample)
         return {"deter": prior["deter"], "stoch": stoch, "logits": logits}, prior
 
     def observe(
@@ -116,8 +158,9 @@ class RSSM(nn.Module):
         if state is None:
             state = self.initial(embed.shape[0], embed.device, embed.dtype)
         posts, priors = [], []
+        layers = self.loop_layers(embed.device.type)
         for t in range(embed.shape[1]):
-            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t])
+            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], layers=layers)
             posts.append(state)
             priors.append(prior)
         return _stack(posts), _stack(priors)
@@ -125,8 +168,9 @@ class RSSM(nn.Module):
     def imagine(self, action: torch.Tensor, state: State) -> State:
         """Open-loop prediction: (B, T, A) actions from a (B, ...) state -> (B, T, ...) prior states."""
         priors = []
+        layers = self.loop_layers(action.device.type)
         for t in range(action.shape[1]):
-            state = self.img_step(state, action[:, t])
+            state = self.img_step(state, action[:, t], layers=layers)
             priors.append(state)
         return _stack(priors)
 
