@@ -152,6 +152,26 @@ def test_rssm_deferred_weight_gradients_equal_per_step_gradients():
         assert ((bf16_deferred[name] - grad).norm() / grad.norm()).item() < 0.02, name
 
 
+def test_stepwise_linear_sums_steps_frees_its_pairs_and_survives_retain_graph():
+    from sb3_mwm.common.deferred import StepwiseLinear
+
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(5, 3)
+    xs = [torch.randn(4, 5, requires_grad=True) for _ in range(6)]
+    loss = sum((torch.tanh(layer(x)) ** 2).sum() for x in xs)
+    expected = torch.autograd.grad(loss, [layer.weight, layer.bias, *xs])
+    stepwise = StepwiseLinear(layer, "cpu")
+    loss = sum((torch.tanh(stepwise(x)) ** 2).sum() for x in xs)
+    loss.backward(retain_graph=True)
+    got = [layer.weight.grad.clone(), layer.bias.grad.clone(), *(x.grad.clone() for x in xs)]
+    for g, e in zip(got, expected):
+        torch.testing.assert_close(g, e)
+    assert not stepwise.pairs.inputs and not stepwise.pairs.grads  # nothing kept after the backward
+    loss.backward()  # a second pass over the retained graph accumulates the same gradients again
+    torch.testing.assert_close(layer.weight.grad, 2 * expected[0])
+    torch.testing.assert_close(layer.bias.grad, 2 * expected[1])
+
+
 def test_rssm_loop_layers_keep_no_graph_when_frozen_or_without_grad():
     rssm = RSSM(24, 4, deter=32, hidden=16, stoch=4, classes=5)
     with torch.no_grad():
