@@ -19,17 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-def autocast_dtype(device_type: str) -> torch.dtype | None:
-    """The dtype autocast casts to on ``device_type`` now, or ``None`` where autocast is off."""
-    try:
-        enabled, dtype = torch.is_autocast_enabled(device_type), torch.get_autocast_dtype(device_type)
-    except (TypeError, AttributeError):  # torch < 2.4
-        if device_type == "cpu":
-            enabled, dtype = torch.is_autocast_cpu_enabled(), torch.get_autocast_cpu_dtype()
-        else:
-            enabled, dtype = torch.is_autocast_enabled(), torch.get_autocast_gpu_dtype()
-    return dtype if enabled else None
+from sb3_mwm.common.layers import autocast_dtype
 
 
 class _Pairs:

@@ -131,15 +131,19 @@ class ViT(nn.Module):
         """The compute dtype of the fused CPU inference path, or None where it does not apply."""
         if torch.is_grad_enabled() or x.device.type != "cpu" or torch.compiler.is_compiling():
             return None
-        dtype = _cpu_autocast_dtype() or x.dtype
+        dtype = autocast_dtype("cpu") or x.dtype
         return dtype if dtype in (torch.float32, torch.bfloat16) and _onednn_linear_works(dtype) else None
 
 
-def _cpu_autocast_dtype() -> torch.dtype | None:
+def autocast_dtype(device_type: str) -> torch.dtype | None:
+    """The dtype autocast casts to on ``device_type`` now, or ``None`` where autocast is off."""
     try:
-        enabled, dtype = torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")
+        enabled, dtype = torch.is_autocast_enabled(device_type), torch.get_autocast_dtype(device_type)
     except (TypeError, AttributeError):  # torch < 2.4
-        enabled, dtype = torch.is_autocast_cpu_enabled(), torch.get_autocast_cpu_dtype()
+        if device_type == "cpu":
+            enabled, dtype = torch.is_autocast_cpu_enabled(), torch.get_autocast_cpu_dtype()
+        else:
+            enabled, dtype = torch.is_autocast_enabled(), torch.get_autocast_gpu_dtype()
     return dtype if enabled else None
 
 

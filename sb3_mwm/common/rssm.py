@@ -77,6 +77,8 @@ class RSSM(nn.Module):
         self.prior_logits = init_dense(nn.Linear(hidden, stoch * classes))
         self.obs_out = nn.Sequential(init_dense(nn.Linear(deter + embed_dim, hidden)), nn.ELU())
         self.post_logits = init_dense(nn.Linear(hidden, stoch * classes))
+        # The steps call img_out[0] / obs_out[0] through `layers` and apply the ELU themselves; the
+        # Sequentials stay for their state-dict keys (img_out.0.weight, ...), which checkpoints hold.
         self.deferred_weight_grads = True
 
     def dense_layers(self) -> Dense:
