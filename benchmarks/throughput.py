@@ -1,7 +1,7 @@
 """Training throughput of MWM and DreamerV2 side by side, against the device's matmul ceiling.
 
     python benchmarks/throughput.py --algos mwm dreamerv2 --preset metaworld --iterations 3 --device cpu \\
-        [--amp none bf16 fp16] [--compile [--compile-mode reduce-overhead]] [--no-tune-malloc] \\
+        [--amp none bf16 fp16] [--compile [--compile-mode reduce-overhead]] [--no-tune-malloc] [--products] \\
         --json benchmarks/results/throughput_cpu_fp32_bf16.json
 
 Builds both agents on the same device through the real training path (the algorithm's
@@ -9,7 +9,9 @@ Builds both agents on the same device through the real training path (the algori
 updates), fills the replay with synthetic 64x64 episodes, warms up until the heap has stopped growing
 (:func:`warm_up`), and times each component (synchronising the device). Counts the FLOPs of one
 iteration with ``FlopCounterMode`` and measures the matmul ceiling (2048^2 in the dtype in use) to
-report the fraction of it reached.
+report the fraction of it reached. ``--products`` (CPU) profiles one more iteration and splits each
+update's time into products (forward, weight gradients, input gradients, with their GFLOP/s) and the
+rest (:func:`product_breakdown`).
 """
 
 from __future__ import annotations
@@ -216,7 +218,103 @@ def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], 
             "matmul_gflops": ceiling,
             "parameters": sum(p.numel() for p in model.policy.parameters()),
         }
+        if args.products:
+            results[key]["products"] = product_breakdown(model)
+            _print_products(key, results[key]["products"])
     return results
+
+
+# Ops that are products (matrix multiplications, convolutions, fused attention) in a CPU profile.
+PRODUCT_OPS = frozenset(
+    {
+        "aten::mm",
+        "aten::addmm",
+        "aten::bmm",
+        "aten::baddbmm",
+        "mkldnn::_linear_pointwise",
+        "aten::mkldnn_convolution",
+        "aten::convolution_backward",
+        "aten::_scaled_dot_product_flash_attention_for_cpu",
+        "aten::_scaled_dot_product_flash_attention_for_cpu_backward",
+    }
+)
+PARTS = {"sb3_mwm.ae": "ae", "sb3_mwm.model": "wm", "sb3_mwm.behavior": "ac"}
+
+
+def _matmul_shape(name: str, shapes: list) -> tuple[int, int, int, int] | None:
+    """(batch, M, K, N) of a matrix-multiplication op from its recorded input shapes, else None."""
+    mats = [list(shape) for shape in shapes if isinstance(shape, (list, tuple)) and len(shape) >= 2]
+    if name == "mkldnn::_linear_pointwise" and mats:  # (X, W, B, ...) or binary (X, other, W, B, ...)
+        x, weight = mats[0], mats[-1]
+        return 1, math.prod(x[:-1]), weight[1], weight[0]
+    if name in ("aten::mm", "aten::addmm") and len(mats) >= 2:
+        (m, k), (_, n) = mats[-2][-2:], mats[-1][-2:]
+        return 1, m, k, n
+    if name in ("aten::bmm", "aten::baddbmm") and len(mats) >= 2:
+        (b, m, k), (_, _, n) = mats[-2][-3:], mats[-1][-3:]
+        return b, m, k, n
+    return None
+
+
+def product_breakdown(model) -> dict[str, dict]:
+    """Where one training iteration's CPU time goes: products against everything else, per update.
+
+    Profiles one ``_train_iteration`` (op self times, so nothing is counted twice) and attributes each
+    op to the update whose ``sb3_mwm.<name>`` scope it ran in (``other``: replay sampling, transfers)
+    and to the backward pass if autograd's engine ran it. Products are split into the forward ones,
+    the backward ones that reduce over the rows (inner dimension larger than both outer ones: the
+    weight gradients of the large layers) and the other backward ones (input gradients); their TFLOP
+    count matrix multiplications only (convolutions and fused attention are timed, not counted).
+    """
+    if model.device.type != "cpu":
+        raise ValueError("--products reads CPU op times; on CUDA, profile with torch.profiler's CUDA activity")
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
+        model._train_iteration(defaultdict(float))
+    parts: dict[str, dict] = {}
+    for event in prof.events():
+        part, backward, parent = "other", False, event.cpu_parent
+        while parent is not None:
+            part = PARTS.get(parent.name, part) if part == "other" else part
+            backward = backward or parent.name.startswith("autograd::engine::evaluate_function")
+            parent = parent.cpu_parent
+        record = parts.setdefault(part, defaultdict(float))
+        seconds = event.self_cpu_time_total / 1e6
+        record["seconds"] += seconds
+        if event.name not in PRODUCT_OPS:
+            continue
+        shape = _matmul_shape(event.name, event.input_shapes)
+        if not backward:
+            kind = "forward"
+        elif shape is not None and shape[2] > max(shape[1], shape[3]):
+            kind = "backward_weight"
+        else:
+            kind = "backward_other"
+        record["product_seconds"] += seconds
+        record[f"{kind}_seconds"] += seconds
+        if shape is not None:
+            record[f"{kind}_tflop"] += 2 * math.prod(shape) / 1e12
+    out = {}
+    for part, record in parts.items():
+        out[part] = {"seconds": record["seconds"], "product_seconds": record["product_seconds"]}
+        out[part]["other_seconds"] = record["seconds"] - record["product_seconds"]
+        for kind in ("forward", "backward_weight", "backward_other"):
+            seconds, tflop = record[f"{kind}_seconds"], record[f"{kind}_tflop"]
+            out[part][kind] = {"seconds": seconds, "tflop": tflop, "gflops": tflop * 1e3 / seconds if seconds else 0.0}
+    return out
+
+
+def _print_products(key: tuple[str, str], breakdown: dict[str, dict]) -> None:
+    algo, amp = key
+    print(f"{algo} ({amp}): one profiled iteration, seconds (GFLOP/s of its matrix products)")
+    print(f"{'part':<6} {'total':>7} {'products':>9} {'forward':>16} {'bwd weight':>16} {'bwd other':>16} {'rest':>7}")
+    for part in ("ae", "wm", "ac", "other"):
+        if part not in breakdown:
+            continue
+        r = breakdown[part]
+        kinds = " ".join(
+            f"{r[k]['seconds']:7.2f} ({r[k]['gflops']:5.0f})" for k in ("forward", "backward_weight", "backward_other")
+        )
+        print(f"{part:<6} {r['seconds']:7.2f} {r['product_seconds']:9.2f} {kinds} {r['other_seconds']:7.2f}")
 
 
 def _report(results: dict[str, dict], amp: str, args) -> dict:
@@ -280,10 +378,18 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--no-tune-malloc", action="store_true", help="leave glibc's malloc as it is (the 'before' measurement)"
     )
+    parser.add_argument(
+        "--products",
+        action="store_true",
+        help="CPU: profile one more iteration and split its time into products (forward, weight and input "
+        "gradients, with their GFLOP/s) and everything else, per update",
+    )
     parser.add_argument("--episodes", type=int, default=4, help="synthetic episodes in the replay")
     parser.add_argument("--episode-length", type=int, default=250)
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
+    if args.products and torch.device(args.device).type != "cpu":
+        parser.error("--products reads CPU op times; on CUDA, profile with torch.profiler's CUDA activity")
     amps = list(dict.fromkeys(args.amp))
     runs = {(algo, amp): build(algo, amp, args) for amp in amps for algo in args.algos}
     results = measure(runs, args)

@@ -226,3 +226,48 @@ def test_throughput_counts_the_fused_inference_vits_flops(throughput):
         counts.append(counter.get_total_flops())
     linear = 2 * 3 * 17 * 2 * (32 * 96 + 32 * 32 + 2 * 32 * 128)  # qkv, proj, fc1, fc2 in 2 blocks
     assert counts[0] == counts[1] >= linear  # (torch 2.13 counts no CPU flash attention: == linear)
+
+
+def test_throughput_product_breakdown_splits_each_update(throughput, capsys):
+    """--products: every update's scope holds its own forward and backward products, FLOPs as counted."""
+    import argparse
+    from collections import defaultdict
+
+    from torch.utils.flop_counter import FlopCounterMode
+
+    args = argparse.Namespace(
+        compile=False, compile_mode="default", preset="tiny", device="cpu", episodes=2, episode_length=40
+    )
+    args.no_tune_malloc = False
+    model = throughput.build("mwm", "none", args)
+    model._train_iteration(defaultdict(float))
+    breakdown = throughput.product_breakdown(model)
+    assert {"ae", "wm", "ac", "other"} <= set(breakdown)
+    for part in ("ae", "wm", "ac"):
+        r = breakdown[part]
+        assert 0 < r["product_seconds"] < r["seconds"]
+        assert r["other_seconds"] == pytest.approx(r["seconds"] - r["product_seconds"])
+        kinds = [r[kind] for kind in ("forward", "backward_weight", "backward_other")]
+        assert sum(kind["seconds"] for kind in kinds) == pytest.approx(r["product_seconds"])
+        # The backward passes run inside their update's scope: weight gradients are attributed to it.
+        assert all(kind["tflop"] > 0 and kind["gflops"] > 0 for kind in kinds), (part, r)
+    assert breakdown["other"]["product_seconds"] == 0  # replay sampling and transfers multiply nothing
+    # Matrix products only, so at most what FlopCounterMode counts for the whole iteration (convolutions too).
+    with FlopCounterMode(display=False) as counter:
+        model._train_iteration(defaultdict(float))
+    counted = sum(breakdown[p][k]["tflop"] for p in breakdown for k in ("forward", "backward_weight", "backward_other"))
+    assert 0.5 * counter.get_total_flops() / 1e12 < counted <= 1.001 * counter.get_total_flops() / 1e12
+    throughput._print_products(("mwm", "none"), breakdown)
+    assert "bwd weight" in capsys.readouterr().out
+
+
+def test_throughput_matmul_shapes_and_products_flag(throughput):
+    shape = throughput._matmul_shape
+    assert shape("aten::mm", [[4, 5], [5, 6]]) == (1, 4, 5, 6)
+    assert shape("aten::addmm", [[6], [4, 5], [5, 6], [], []]) == (1, 4, 5, 6)
+    assert shape("aten::bmm", [[3, 4, 5], [3, 5, 6]]) == (3, 4, 5, 6)
+    assert shape("mkldnn::_linear_pointwise", [[2, 7, 5], [6, 5], [6], [], [], []]) == (1, 14, 5, 6)
+    assert shape("mkldnn::_linear_pointwise", [[2, 7, 5], [2, 7, 6], [6, 5], [6], []]) == (1, 14, 5, 6)  # binary
+    assert shape("aten::mkldnn_convolution", [[1, 3, 8, 8], [4, 3, 3, 3]]) is None
+    with pytest.raises(SystemExit):
+        throughput.main(["--preset", "tiny", "--device", "cuda", "--products"])

@@ -331,14 +331,18 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         return out
 
     def _timed(self, name: str, timings: dict[str, float], fn, *args):
-        if not (self.log_update_time if self.log_update_time is not None else self.device.type != "cuda"):
-            return fn(*args)
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        start = time.perf_counter()
-        result = fn(*args)
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
+        """``fn(*args)`` in a profiler scope ``sb3_mwm.<name>``, its time added to ``timings[name]`` (ms)."""
+        # The scope costs microseconds without a profiler; with one (torch.profiler, benchmarks/throughput.py
+        # --products) it tells the AE, world-model and actor-critic updates apart, backward included.
+        with torch.profiler.record_function(f"sb3_mwm.{name}"):
+            if not (self.log_update_time if self.log_update_time is not None else self.device.type != "cuda"):
+                return fn(*args)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            start = time.perf_counter()
+            result = fn(*args)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
         timings[name] += 1000 * (time.perf_counter() - start)
         return result
 
