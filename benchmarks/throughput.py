@@ -224,20 +224,13 @@ def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], 
     return results
 
 
-# Ops that are products (matrix multiplications, convolutions, fused attention) in a CPU profile.
-PRODUCT_OPS = frozenset(
-    {
-        "aten::mm",
-        "aten::addmm",
-        "aten::bmm",
-        "aten::baddbmm",
-        "mkldnn::_linear_pointwise",
-        "aten::mkldnn_convolution",
-        "aten::convolution_backward",
-        "aten::_scaled_dot_product_flash_attention_for_cpu",
-        "aten::_scaled_dot_product_flash_attention_for_cpu_backward",
-    }
+# Matrix multiplications (leaf ops) and fused attention in a CPU profile; convolutions are taken whole
+# (``aten::convolution`` and ``aten::convolution_backward`` with everything they call).
+MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "mkldnn::_linear_pointwise"})
+ATTENTION_OPS = frozenset(
+    {"aten::_scaled_dot_product_flash_attention_for_cpu", "aten::_scaled_dot_product_flash_attention_for_cpu_backward"}
 )
+CONVOLUTION_OPS = frozenset({"aten::convolution", "aten::convolution_backward"})
 PARTS = {"sb3_mwm.ae": "ae", "sb3_mwm.model": "wm", "sb3_mwm.behavior": "ac"}
 
 
@@ -256,15 +249,37 @@ def _matmul_shape(name: str, shapes: list) -> tuple[int, int, int, int] | None:
     return None
 
 
+def _convolution_flop(name: str, shapes: list, args: list) -> int:
+    """FLOPs of an ``aten::convolution`` / ``aten::convolution_backward`` from its shapes and arguments."""
+    if name == "aten::convolution":  # (input, weight, bias, stride, padding, dilation, transposed, ...)
+        x, weight = shapes[0], shapes[1]
+        stride, padding, dilation, transposed = args[3], args[4], args[5], args[6]
+        if transposed:  # every input pixel meets the whole kernel
+            return 2 * math.prod(x) * math.prod(weight[1:])
+        spatial = [
+            (size + 2 * pad - dil * (k - 1) - 1) // st + 1
+            for size, k, st, pad, dil in zip(x[2:], weight[2:], stride, padding, dilation, strict=True)
+        ]
+        return 2 * x[0] * weight[0] * math.prod(spatial) * math.prod(weight[1:])
+    # (grad_output, input, weight, bias_sizes, stride, padding, dilation, transposed, output_padding,
+    # groups, output_mask): the input and weight gradients each cost one forward pass.
+    grad_output, x, weight = shapes[0], shapes[1], shapes[2]
+    transposed, mask = args[7], args[10]
+    one_pass = 2 * math.prod(x if transposed else grad_output) * math.prod(weight[1:])
+    return one_pass * (int(bool(mask[0])) + int(bool(mask[1])))
+
+
 def product_breakdown(model) -> dict[str, dict]:
     """Where one training iteration's CPU time goes: products against everything else, per update.
 
     Profiles one ``_train_iteration`` (op self times, so nothing is counted twice) and attributes each
     op to the update whose ``sb3_mwm.<name>`` scope it ran in (``other``: replay sampling, transfers)
-    and to the backward pass if autograd's engine ran it. Products are split into the forward ones,
-    the backward ones that reduce over the rows (inner dimension larger than both outer ones: the
-    weight gradients of the large layers) and the other backward ones (input gradients); their TFLOP
-    count matrix multiplications only (convolutions and fused attention are timed, not counted).
+    and to the backward pass if autograd's engine ran it. Products (matrix multiplications,
+    convolutions with all they call, fused attention) are split into the forward ones, the backward
+    matrix products that reduce over the rows (inner dimension larger than both outer ones: the weight
+    gradients of the large layers) and the other backward ones (input gradients; convolutions'
+    backward, which computes both). TFLOP count matrix products and convolutions (as
+    ``FlopCounterMode`` does); fused attention is timed only.
     """
     if model.device.type != "cpu":
         raise ValueError("--products reads CPU op times; on CUDA, profile with torch.profiler's CUDA activity")
@@ -272,17 +287,23 @@ def product_breakdown(model) -> dict[str, dict]:
         model._train_iteration(defaultdict(float))
     parts: dict[str, dict] = {}
     for event in prof.events():
-        part, backward, parent = "other", False, event.cpu_parent
+        part, backward, convolution, parent = "other", False, None, event.cpu_parent
         while parent is not None:
             part = PARTS.get(parent.name, part) if part == "other" else part
             backward = backward or parent.name.startswith("autograd::engine::evaluate_function")
+            convolution = convolution or (parent if parent.name in CONVOLUTION_OPS else None)
             parent = parent.cpu_parent
         record = parts.setdefault(part, defaultdict(float))
         seconds = event.self_cpu_time_total / 1e6
         record["seconds"] += seconds
-        if event.name not in PRODUCT_OPS:
-            continue
-        shape = _matmul_shape(event.name, event.input_shapes)
+        shape, flop = None, 0
+        if event.name in CONVOLUTION_OPS and convolution is None:
+            flop = _convolution_flop(event.name, event.input_shapes, event.concrete_inputs)
+        elif event.name in MATMUL_OPS and convolution is None:
+            shape = _matmul_shape(event.name, event.input_shapes)
+            flop = 2 * math.prod(shape) if shape is not None else 0
+        elif convolution is None and event.name not in ATTENTION_OPS:
+            continue  # not a product
         if not backward:
             kind = "forward"
         elif shape is not None and shape[2] > max(shape[1], shape[3]):
@@ -291,8 +312,7 @@ def product_breakdown(model) -> dict[str, dict]:
             kind = "backward_other"
         record["product_seconds"] += seconds
         record[f"{kind}_seconds"] += seconds
-        if shape is not None:
-            record[f"{kind}_tflop"] += 2 * math.prod(shape) / 1e12
+        record[f"{kind}_tflop"] += flop / 1e12
     out = {}
     for part, record in parts.items():
         out[part] = {"seconds": record["seconds"], "product_seconds": record["product_seconds"]}

@@ -228,7 +228,8 @@ def test_throughput_counts_the_fused_inference_vits_flops(throughput):
     assert counts[0] == counts[1] >= linear  # (torch 2.13 counts no CPU flash attention: == linear)
 
 
-def test_throughput_product_breakdown_splits_each_update(throughput, capsys):
+@pytest.mark.parametrize("algo", ["mwm", "dreamerv2"])
+def test_throughput_product_breakdown_splits_each_update(throughput, algo, capsys):
     """--products: every update's scope holds its own forward and backward products, FLOPs as counted."""
     import argparse
     from collections import defaultdict
@@ -239,11 +240,12 @@ def test_throughput_product_breakdown_splits_each_update(throughput, capsys):
         compile=False, compile_mode="default", preset="tiny", device="cpu", episodes=2, episode_length=40
     )
     args.no_tune_malloc = False
-    model = throughput.build("mwm", "none", args)
+    model = throughput.build(algo, "none", args)
     model._train_iteration(defaultdict(float))
     breakdown = throughput.product_breakdown(model)
-    assert {"ae", "wm", "ac", "other"} <= set(breakdown)
-    for part in ("ae", "wm", "ac"):
+    parts = ["ae", "wm", "ac"] if algo == "mwm" else ["wm", "ac"]
+    assert set(breakdown) == {*parts, "other"}
+    for part in parts:
         r = breakdown[part]
         assert 0 < r["product_seconds"] < r["seconds"]
         assert r["other_seconds"] == pytest.approx(r["seconds"] - r["product_seconds"])
@@ -252,12 +254,13 @@ def test_throughput_product_breakdown_splits_each_update(throughput, capsys):
         # The backward passes run inside their update's scope: weight gradients are attributed to it.
         assert all(kind["tflop"] > 0 and kind["gflops"] > 0 for kind in kinds), (part, r)
     assert breakdown["other"]["product_seconds"] == 0  # replay sampling and transfers multiply nothing
-    # Matrix products only, so at most what FlopCounterMode counts for the whole iteration (convolutions too).
+    # The products' FLOPs (matrix products and convolutions, from the profiled shapes) are what
+    # FlopCounterMode counts for the same iteration.
     with FlopCounterMode(display=False) as counter:
         model._train_iteration(defaultdict(float))
     counted = sum(breakdown[p][k]["tflop"] for p in breakdown for k in ("forward", "backward_weight", "backward_other"))
-    assert 0.5 * counter.get_total_flops() / 1e12 < counted <= 1.001 * counter.get_total_flops() / 1e12
-    throughput._print_products(("mwm", "none"), breakdown)
+    assert counted == pytest.approx(counter.get_total_flops() / 1e12, rel=1e-3)
+    throughput._print_products((algo, "none"), breakdown)
     assert "bwd weight" in capsys.readouterr().out
 
 
@@ -269,5 +272,18 @@ def test_throughput_matmul_shapes_and_products_flag(throughput):
     assert shape("mkldnn::_linear_pointwise", [[2, 7, 5], [6, 5], [6], [], [], []]) == (1, 14, 5, 6)
     assert shape("mkldnn::_linear_pointwise", [[2, 7, 5], [2, 7, 6], [6, 5], [6], []]) == (1, 14, 5, 6)  # binary
     assert shape("aten::mkldnn_convolution", [[1, 3, 8, 8], [4, 3, 3, 3]]) is None
+    flop = throughput._convolution_flop
+    # 3 -> 4 channels, kernel 3, stride 2, padding 1 on 8x8: a 4x4 output, 27 multiply-adds per output value.
+    assert flop("aten::convolution", [[2, 3, 8, 8], [4, 3, 3, 3]], [0, 0, 0, [2, 2], [1, 1], [1, 1], False]) == (
+        2 * 2 * 4 * 16 * 27
+    )
+    # Transposed (weight in, out/groups, k, k): each of the 2x4x4x4 input values meets 3x3x3 outputs.
+    assert flop("aten::convolution", [[2, 4, 4, 4], [4, 3, 3, 3]], [0, 0, 0, [2, 2], [0, 0], [1, 1], True]) == (
+        2 * 2 * 4 * 16 * 27
+    )
+    backward = [[2, 4, 4, 4], [2, 3, 8, 8], [4, 3, 3, 3]]
+    args = [0, 0, 0, 0, [2, 2], [1, 1], [1, 1], False, [0, 0], 1]
+    assert flop("aten::convolution_backward", backward, [*args, [True, True, True]]) == 2 * (2 * 2 * 4 * 16 * 27)
+    assert flop("aten::convolution_backward", backward, [*args, [False, True, True]]) == 2 * 2 * 4 * 16 * 27
     with pytest.raises(SystemExit):
         throughput.main(["--preset", "tiny", "--device", "cuda", "--products"])
