@@ -77,6 +77,24 @@ def test_sincos_positions():
     assert patches.abs().max() <= 1.0
 
 
+def test_feature_decoder_input_is_the_feature_token_then_positioned_mask_tokens():
+    """The decoder's ViT input: [feature_in(f) + pos_0, mask_token + pos_1..N] (appendix E.2), gradients included."""
+    torch.manual_seed(0)
+    config = tiny_config()
+    decoder = FeatureDecoder(config.feature_size, config)
+    seen = {}
+    decoder.vit.register_forward_hook(lambda module, args, out: seen.update(x=args[0]))
+    feature = torch.randn(3, 2, config.feature_size)
+    decoder(feature).square().sum().backward()
+    grad = decoder.mask_token.grad.clone()
+    x = decoder.feature_in(feature.reshape(6, -1))[:, None]
+    expected = torch.cat([x, decoder.mask_token.expand(6, decoder.tokens, -1)], 1) + decoder.pos
+    torch.testing.assert_close(seen["x"], expected, rtol=0, atol=0)
+    decoder.zero_grad()
+    decoder.out(decoder.vit(expected)[:, 1:]).square().sum().backward()
+    torch.testing.assert_close(grad, decoder.mask_token.grad)
+
+
 def test_world_model_modules_shapes():
     config = tiny_config()
     encoder = FeatureEncoder(config)
