@@ -232,6 +232,7 @@ ATTENTION_OPS = frozenset(
 )
 CONVOLUTION_OPS = frozenset({"aten::convolution", "aten::convolution_backward"})
 PARTS = {"sb3_mwm.ae": "ae", "sb3_mwm.model": "wm", "sb3_mwm.behavior": "ac"}
+PRODUCTS_ON_CPU_ONLY = "--products reads CPU op times; on CUDA, profile with torch.profiler's CUDA activity"
 
 
 def _matmul_shape(name: str, shapes: list) -> tuple[int, int, int, int] | None:
@@ -282,7 +283,7 @@ def product_breakdown(model) -> dict[str, dict]:
     ``FlopCounterMode`` does); fused attention is timed only.
     """
     if model.device.type != "cpu":
-        raise ValueError("--products reads CPU op times; on CUDA, profile with torch.profiler's CUDA activity")
+        raise ValueError(PRODUCTS_ON_CPU_ONLY)
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
         model._train_iteration(defaultdict(float))
     parts: dict[str, dict] = {}
@@ -409,7 +410,7 @@ def main(argv=None) -> None:
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
     if args.products and torch.device(args.device).type != "cpu":
-        parser.error("--products reads CPU op times; on CUDA, profile with torch.profiler's CUDA activity")
+        parser.error(PRODUCTS_ON_CPU_ONLY)  # before minutes of building models
     amps = list(dict.fromkeys(args.amp))
     runs = {(algo, amp): build(algo, amp, args) for amp in amps for algo in args.algos}
     results = measure(runs, args)

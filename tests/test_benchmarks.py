@@ -237,9 +237,14 @@ def test_throughput_product_breakdown_splits_each_update(throughput, algo, capsy
     from torch.utils.flop_counter import FlopCounterMode
 
     args = argparse.Namespace(
-        compile=False, compile_mode="default", preset="tiny", device="cpu", episodes=2, episode_length=40
+        compile=False,
+        compile_mode="default",
+        preset="tiny",
+        device="cpu",
+        episodes=2,
+        episode_length=40,
+        no_tune_malloc=False,
     )
-    args.no_tune_malloc = False
     model = throughput.build(algo, "none", args)
     model._train_iteration(defaultdict(float))
     breakdown = throughput.product_breakdown(model)
