@@ -1,5 +1,8 @@
 """bf16 / fp16 autocast and torch.compile compute the same losses as eager fp32 (within their precision)."""
 
+import statistics
+
+import numpy as np
 import pytest
 import torch
 
@@ -13,18 +16,18 @@ def policy_losses_finite(metrics):
     return all(bool(torch.isfinite(value).all()) for key, value in metrics.items() if key.endswith("_loss"))
 
 
-def _losses(policy_class, overrides, **options):
-    torch.manual_seed(0)
+def _losses(policy_class, overrides, seed=0, **options):
+    torch.manual_seed(seed)
     policy = policy_class(OBS_SPACE, ACTION_SPACE, config=tiny_config(**overrides, **options))
     batch = random_batch(batch=2, length=6)
     out = {}
     if hasattr(policy, "autoencoder"):
-        torch.manual_seed(1)  # the same masks in every configuration
+        torch.manual_seed(seed + 1)  # the same masks in every configuration
         out.update(policy.autoencoder_update(batch["observation"].flatten(0, 1), batch["reward"].flatten()))
-    torch.manual_seed(2)  # the same latent samples
+    torch.manual_seed(seed + 2)  # the same latent samples
     post, metrics = policy.world_model_update(batch)
     out.update(metrics)
-    torch.manual_seed(3)
+    torch.manual_seed(seed + 3)
     out.update(policy.behavior_update(post))
     return out
 
@@ -47,10 +50,18 @@ def test_mixed_precision_matches_fp32(policy_class, overrides, amp):
         # job), so the world model the actor-critic imagines with differs from fp32's after one update.
         assert policy_losses_finite(bf16)
         return
-    for key in ("critic_loss", "critic_value", "imagined_return"):
-        # Imagination samples categorical latents for 10 steps: bf16 shifts their probabilities enough to
-        # flip some samples, so the behaviour losses agree more loosely.
-        assert bf16[key].item() == pytest.approx(fp32[key].item(), rel=0.2, abs=1e-2), key
+    # Imagination samples categorical latents for 10 steps: bf16 shifts their probabilities enough to
+    # flip some samples, so a single run's behaviour losses can differ by their own size (the imagined
+    # return is a difference of rewards and values near zero). Over seeds, they agree to a few percent.
+    keys = ("actor_loss", "critic_loss", "critic_value", "imagined_reward", "imagined_return")
+    deviations = {key: [] for key in keys}
+    for seed in (0, 10, 20, 30):
+        fp32 = _losses(policy_class, overrides, seed) if seed else fp32
+        bf16 = _losses(policy_class, overrides, seed, amp=amp) if seed else bf16
+        for key in keys:
+            deviations[key].append(abs(bf16[key].item() - fp32[key].item()) / (abs(fp32[key].item()) + 1e-2))
+    for key, values in deviations.items():
+        assert statistics.median(values) < 0.15, (key, values)
 
 
 def test_compiled_matches_eager():
@@ -122,7 +133,8 @@ def test_fused_cpu_inference_vit_matches_the_eager_blocks(amp, monkeypatch):
             vit.fused_inference = False
             eager = vit(x)
     assert len(calls) == 2
-    assert fused.dtype == eager.dtype == torch.float32
+    # Under bf16 autocast the residual stream, and so the output, is bf16 on both paths.
+    assert fused.dtype == eager.dtype == (amp or torch.float32)
     # fp32: the same products in another summation order; bf16: GELU before rounding, not after.
     tolerance = 1e-5 if amp is None else 0.02
     assert (fused - eager).abs().max() < tolerance * eager.abs().max()
@@ -145,3 +157,35 @@ def test_channels_last_stem_input_computes_the_nchw_features():
         images = torch.rand(2, 3, 3, 64, 64) - 0.5
         expected = encoder.net(images.flatten(0, 1)).flatten(1).view(2, 3, -1)
         torch.testing.assert_close(encoder(images), expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "policy_class, overrides", [(MWMPolicy, {}), (DreamerV2Policy, DREAMERV2_OVERRIDES)], ids=["mwm", "dreamerv2"]
+)
+def test_bf16_keeps_bf16_states_and_forms_distributions_in_fp32(policy_class, overrides):
+    """bf16 autocast: RSSM states and ViT streams in bf16 (the authors' mixed policy), heads and losses in fp32."""
+    from sb3_mwm.common.rssm import flatten_state
+
+    torch.manual_seed(0)
+    policy = policy_class(OBS_SPACE, ACTION_SPACE, config=tiny_config(**overrides, amp="bf16"))
+    batch = random_batch(batch=2, length=6)
+    post, metrics = policy.world_model_update(batch)
+    assert {value.dtype for value in post.values()} == {torch.bfloat16}
+    assert all(value.dtype == torch.float32 for value in metrics.values())
+    start = flatten_state(post)
+    with policy.autocast():
+        feature = policy.world_model.rssm.feature(start)
+        assert feature.dtype == torch.bfloat16
+        assert policy.world_model.reward(feature).dtype == torch.float32
+        assert policy.actor_critic.critic(feature).dtype == torch.float32
+        dist = policy.actor_critic.actor(feature)
+        assert dist.loc.dtype == dist.scale.dtype == dist.rsample().dtype == torch.float32
+        seq = policy.actor_critic.imagine(policy.world_model, start, 3)
+        assert seq["feature"].dtype == torch.bfloat16 and seq["action"].dtype == torch.float32
+    assert all(torch.isfinite(value).all() for value in policy.behavior_update(post).values())
+    # Without autocast (and when acting, which runs in fp32), the states stay fp32.
+    fp32 = policy_class(OBS_SPACE, ACTION_SPACE, config=tiny_config(**overrides))
+    post, _ = fp32.world_model_update(batch)
+    assert {value.dtype for value in post.values()} == {torch.float32}
+    actions, _ = policy.predict(batch["observation"][:, 0].numpy())
+    assert actions.dtype == np.float32 and np.isfinite(actions).all()

@@ -70,7 +70,9 @@ class Attention(nn.Module):
             # accumulates in fp32; the probabilities are rounded to bf16 for the second product, as
             # flash attention does on GPUs.
             with torch.autocast("cpu", enabled=False):
-                scores = torch.matmul(q, k.transpose(-2, -1)) * q.shape[-1] ** -0.5
+                # k gathered row by row into (B, heads, N, d), then a transposed view: the product reads
+                # it as a transposed operand, where k^T itself would be materialised element by element.
+                scores = torch.matmul(q, k.contiguous().transpose(-2, -1)) * q.shape[-1] ** -0.5
                 return torch.matmul(torch.softmax(scores, -1), v)
         return F.scaled_dot_product_attention(q, k, v)
 
@@ -116,6 +118,13 @@ class ViT(nn.Module):
         self.fused_inference = True
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if autocast_dtype(x.device.type) == torch.bfloat16 and x.dtype != torch.bfloat16:
+            # Under bf16 autocast the residual stream runs in bf16 too (fp32's range; LayerNorm still
+            # accumulates in fp32): an fp32 stream makes every block cast its LayerNorm outputs to
+            # bf16 for the products, and their gradients back, and doubles the traffic of the residual
+            # adds and LayerNorms, all memory-bound (AE update 2.78 -> 2.59 s, world model 5.71 ->
+            # 4.92 s at paper size on the development CPU, benchmarks/results/throughput.md).
+            x = x.to(torch.bfloat16)
         dtype = self._fused_dtype(x) if self.fused_inference else None
         if dtype is not None:
             with torch.autocast("cpu", enabled=False):

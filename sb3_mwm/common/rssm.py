@@ -10,7 +10,7 @@ from torch import nn
 
 from sb3_mwm.common.deferred import StepwiseLinear
 from sb3_mwm.common.distributions import categorical_kl, one_hot_mode, sample_one_hot_straight_through
-from sb3_mwm.common.layers import init_dense
+from sb3_mwm.common.layers import autocast_dtype, init_dense
 
 # A model state is a dict of tensors: deter (..., deter), stoch (..., S*K) one-hot, logits (..., S, K).
 State = dict[str, torch.Tensor]
@@ -56,6 +56,10 @@ class RSSM(nn.Module):
     ``observe`` and ``imagine`` run the dense layers as :class:`StepwiseLinear` (one weight-gradient
     product per loop instead of one per step, weights cast once under autocast);
     ``deferred_weight_grads = False`` (set when compiling) runs the modules themselves.
+
+    Under autocast, ``observe`` keeps the states in the autocast dtype (:func:`state_dtype`), as the
+    authors' mixed-precision policy does (their ``RSSM.initial`` uses the compute dtype); the steps
+    keep whatever dtype their input state has. Distributions and losses are formed in fp32.
     """
 
     def __init__(
@@ -130,7 +134,7 @@ class RSSM(nn.Module):
         ``layers``: a loop's :meth:`loop_layers` (default: the modules).
         """
         layers = layers or self.dense_layers()
-        x = self.img_in_act(layers["img_in"](torch.cat([state["stoch"], action], -1)))
+        x = self.img_in_act(layers["img_in"](torch.cat([state["stoch"], action.to(state["stoch"].dtype)], -1)))
         deter = self.gru(x, state["deter"], layers["gru"])
         logits, stoch = self._stochastic(layers["prior_logits"](F.elu(layers["img_out"](deter))), sample)
         return {"deter": deter, "stoch": stoch, "logits": logits}
@@ -146,6 +150,7 @@ class RSSM(nn.Module):
     ) -> tuple[State, State]:
         """Posterior step: returns (posterior, prior), each a (B, ...) state (``layers`` as in img_step)."""
         layers = layers or self.dense_layers()
+        action = action.to(state["deter"].dtype)
         keep = (1.0 - is_first.to(action.dtype)).unsqueeze(-1)  # (B, 1): zero the state at episode starts
         state = {key: value * (keep if value.ndim == 2 else keep.unsqueeze(-1)) for key, value in state.items()}
         prior = self.img_step(state, action * keep, sample, layers)
@@ -157,8 +162,11 @@ class RSSM(nn.Module):
         self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor, state: State | None = None
     ) -> tuple[State, State]:
         """Filter (B, T, E) embeddings, (B, T, A) previous actions and (B, T) flags -> (B, T, ...) states."""
+        dtype = state_dtype(embed.device.type, embed.dtype)
         if state is None:
-            state = self.initial(embed.shape[0], embed.device, embed.dtype)
+            state = self.initial(embed.shape[0], embed.device, dtype)
+        else:
+            state = {key: value.to(dtype) for key, value in state.items()}
         posts, priors = [], []
         layers = self.loop_layers(embed.device.type)
         for t in range(embed.shape[1]):
@@ -184,15 +192,26 @@ class RSSM(nn.Module):
         ``balance`` of the gradient trains the prior towards sg(posterior), the rest regularises the
         posterior towards sg(prior). Free bits clip each (b, t) value (MWM) or the mean (DreamerV2).
         """
-        value = categorical_kl(post["logits"], prior["logits"])  # (B, T)
-        prior_term = categorical_kl(post["logits"].detach(), prior["logits"])
-        post_term = categorical_kl(post["logits"], prior["logits"].detach())
+        post_logits, prior_logits = post["logits"].float(), prior["logits"].float()
+        value = categorical_kl(post_logits, prior_logits)  # (B, T)
+        prior_term = categorical_kl(post_logits.detach(), prior_logits)
+        post_term = categorical_kl(post_logits, prior_logits.detach())
         loss = balance * prior_term + (1 - balance) * post_term
         if per_element:
             loss = torch.clamp(scale * loss, min=free).mean()
         else:
             loss = scale * torch.clamp(loss.mean(), min=free)
         return loss, value.mean()
+
+
+def state_dtype(device_type: str, default: torch.dtype) -> torch.dtype:
+    """The dtype of the RSSM's states: autocast's on ``device_type`` (bf16 / fp16), else ``default``.
+
+    Under bf16 autocast, fp32 states made every step cast the GRU state to bf16 for its products and
+    run the gate arithmetic, concatenations and their gradients at twice the memory traffic
+    (benchmarks/results/throughput.md).
+    """
+    return autocast_dtype(device_type) or default
 
 
 def _stack(states: list[State]) -> State:

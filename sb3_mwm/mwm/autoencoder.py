@@ -64,10 +64,15 @@ class MaskedAutoencoder(nn.Module):
         self.reward_head = init_output(nn.Linear(dec, 1), 1.0) if config.ae_reward_head else None
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        # normalize() as one multiply-add: (x / 255 - mean) / std = x * scale + shift.
+        self.register_buffer("scale", 1.0 / (255.0 * self.std), persistent=False)
+        self.register_buffer("shift", -self.mean / self.std, persistent=False)
 
     def normalize(self, frames: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) uint8 -> ImageNet-standardised float."""
-        return (frames.to(self.mean.dtype) / 255.0 - self.mean) / self.std
+        # One pass after the cast instead of three (on channels-last frames, whose innermost dimension is
+        # the 3 channels, each broadcast pass was 3x slower still): equal to fp32 rounding.
+        return torch.addcmul(self.shift, frames.to(self.scale.dtype), self.scale)
 
     def patchify(self, images: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, P, patch*patch*C), row-major patches with channels last."""
