@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
@@ -26,15 +25,18 @@ def sample_one_hot_straight_through(logits: torch.Tensor) -> torch.Tensor:
     # draws one exponential per class and was 16x slower on (80 000, 32) probabilities.
     uniform = torch.rand((*probs.shape[:-1], 1), device=probs.device, dtype=torch.float32)
     index = (probs.detach().float().cumsum(-1) < uniform).sum(-1).clamp_(max=classes - 1)
-    sample = F.one_hot(index, classes).to(probs.dtype)
-    return sample + probs - probs.detach()
+    return _one_hot(index, probs) + probs - probs.detach()
+
+
+def _one_hot(index: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``F.one_hot(index)`` in ``like``'s dtype, written there directly (no int64 one-hot and cast: 5x faster)."""
+    return torch.zeros_like(like).scatter_(-1, index.unsqueeze(-1), 1.0)
 
 
 def one_hot_mode(logits: torch.Tensor) -> torch.Tensor:
     """The most likely class of each variable, one-hot, with straight-through gradients."""
     probs = torch.softmax(logits, -1)
-    mode = F.one_hot(logits.argmax(-1), logits.shape[-1]).to(probs.dtype)
-    return mode + probs - probs.detach()
+    return _one_hot(logits.argmax(-1), probs) + probs - probs.detach()
 
 
 def categorical_kl(logits_p: torch.Tensor, logits_q: torch.Tensor) -> torch.Tensor:
