@@ -51,17 +51,19 @@ def test_mixed_precision_matches_fp32(policy_class, overrides, amp):
         assert policy_losses_finite(bf16)
         return
     # Imagination samples categorical latents for 10 steps: bf16 shifts their probabilities enough to
-    # flip some samples, so a single run's behaviour losses can differ by their own size (the imagined
-    # return is a difference of rewards and values near zero). Over seeds, they agree to a few percent.
+    # flip some samples, so one seed's behaviour losses can differ by their own size (the actor loss and
+    # the imagined return are differences of rewards and values, near zero for some seeds). Over six
+    # seeds the typical deviation is a few percent of the quantity's typical size (MWM <= 5 %).
     keys = ("actor_loss", "critic_loss", "critic_value", "imagined_reward", "imagined_return")
-    deviations = {key: [] for key in keys}
-    for seed in (0, 10, 20, 30):
+    deviations, sizes = {key: [] for key in keys}, {key: [] for key in keys}
+    for seed in range(0, 60, 10):
         fp32 = _losses(policy_class, overrides, seed) if seed else fp32
         bf16 = _losses(policy_class, overrides, seed, amp=amp) if seed else bf16
         for key in keys:
-            deviations[key].append(abs(bf16[key].item() - fp32[key].item()) / (abs(fp32[key].item()) + 1e-2))
-    for key, values in deviations.items():
-        assert statistics.median(values) < 0.15, (key, values)
+            deviations[key].append(abs(bf16[key].item() - fp32[key].item()))
+            sizes[key].append(abs(fp32[key].item()))
+    for key in keys:
+        assert statistics.median(deviations[key]) < 0.15 * statistics.mean(sizes[key]), (key, deviations[key])
 
 
 def test_compiled_matches_eager():
