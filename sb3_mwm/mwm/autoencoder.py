@@ -136,7 +136,7 @@ class MaskedAutoencoder(nn.Module):
         loss = pixel_loss
         metrics = {"ae_pixel_loss": pixel_loss.detach()}
         if reward_pred is not None:
-            reward_loss = F.mse_loss(reward_pred.float(), symlog(reward.float()))  # in fp32 under autocast too
+            reward_loss = F.mse_loss(reward_pred, symlog(reward.to(reward_pred.dtype)))
             loss = loss + self.config.ae_reward_scale * reward_loss
             metrics["ae_reward_loss"] = reward_loss.detach()
         metrics["ae_loss"] = loss.detach()
