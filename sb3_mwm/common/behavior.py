@@ -41,7 +41,7 @@ class Actor(nn.Module):
         self.min_std, self.max_std = config.actor_min_std, config.actor_max_std
 
     def forward(self, feature: torch.Tensor) -> TruncatedNormal:
-        mean, std = self.net(feature).float().chunk(2, -1)  # the distribution in fp32 under autocast too
+        mean, std = self.net(feature).chunk(2, -1)
         std = (self.max_std - self.min_std) * torch.sigmoid(std) + self.min_std
         return TruncatedNormal(torch.tanh(mean), std, -1.0, 1.0)
 
@@ -54,7 +54,7 @@ class Critic(nn.Module):
         self.net = MLP(feature, 1, config.units, config.mlp_layers)
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
-        return self.net(feature).squeeze(-1).float()
+        return self.net(feature).squeeze(-1)
 
 
 class RewardNormalizer(nn.Module):

@@ -29,7 +29,7 @@ def sample_one_hot_straight_through(logits: torch.Tensor) -> torch.Tensor:
 
 
 def _one_hot(index: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """``F.one_hot(index)`` in ``like``'s dtype, written there directly (no int64 one-hot and cast: 5x faster)."""
+    """``F.one_hot(index)`` in ``like``'s dtype, written there directly (no int64 one-hot and cast: 2-4x faster)."""
     return torch.zeros_like(like).scatter_(-1, index.unsqueeze(-1), 1.0)
 
 

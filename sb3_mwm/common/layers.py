@@ -29,7 +29,11 @@ def init_output(layer: nn.Linear, scale: float = 0.1) -> nn.Linear:
 
 
 class MLP(nn.Module):
-    """``layers`` dense ELU layers of ``units``, then a linear output initialised at scale 0.1."""
+    """``layers`` dense ELU layers of ``units``, then a linear output initialised at scale 0.1.
+
+    The distribution heads' network (actor, critic, reward, discount): its output is fp32 under
+    autocast too, so every distribution and loss is formed in fp32 (the authors' ``DistLayer`` casts).
+    """
 
     def __init__(self, in_dim: int, out_dim: int, units: int, layers: int, out_scale: float = 0.1):
         super().__init__()
@@ -40,7 +44,7 @@ class MLP(nn.Module):
         self.out = init_output(nn.Linear(units if layers else in_dim, out_dim), out_scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(self.hidden(x))
+        return self.out(self.hidden(x)).float()
 
 
 class Attention(nn.Module):

@@ -57,7 +57,7 @@ class RSSM(nn.Module):
     product per loop instead of one per step, weights cast once under autocast);
     ``deferred_weight_grads = False`` (set when compiling) runs the modules themselves.
 
-    Under autocast, ``observe`` keeps the states in the autocast dtype (:func:`state_dtype`), as the
+    Under autocast, ``observe`` keeps the states in the autocast dtype, as the
     authors' mixed-precision policy does (their ``RSSM.initial`` uses the compute dtype); the steps
     keep whatever dtype their input state has. Distributions and losses are formed in fp32.
     """
@@ -150,8 +150,7 @@ class RSSM(nn.Module):
     ) -> tuple[State, State]:
         """Posterior step: returns (posterior, prior), each a (B, ...) state (``layers`` as in img_step)."""
         layers = layers or self.dense_layers()
-        action = action.to(state["deter"].dtype)
-        keep = (1.0 - is_first.to(action.dtype)).unsqueeze(-1)  # (B, 1): zero the state at episode starts
+        keep = (1.0 - is_first.to(state["deter"].dtype)).unsqueeze(-1)  # (B, 1): zero the state at episode starts
         state = {key: value * (keep if value.ndim == 2 else keep.unsqueeze(-1)) for key, value in state.items()}
         prior = self.img_step(state, action * keep, sample, layers)
         hidden = F.elu(layers["obs_out"](torch.cat([prior["deter"], embed], -1)))
@@ -162,7 +161,9 @@ class RSSM(nn.Module):
         self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor, state: State | None = None
     ) -> tuple[State, State]:
         """Filter (B, T, E) embeddings, (B, T, A) previous actions and (B, T) flags -> (B, T, ...) states."""
-        dtype = state_dtype(embed.device.type, embed.dtype)
+        # Under bf16 autocast, fp32 states made every step cast the GRU state to bf16 for its products
+        # and run the gate arithmetic, concatenations and their gradients at twice the memory traffic.
+        dtype = autocast_dtype(embed.device.type) or embed.dtype
         if state is None:
             state = self.initial(embed.shape[0], embed.device, dtype)
         else:
@@ -202,16 +203,6 @@ class RSSM(nn.Module):
         else:
             loss = scale * torch.clamp(loss.mean(), min=free)
         return loss, value.mean()
-
-
-def state_dtype(device_type: str, default: torch.dtype) -> torch.dtype:
-    """The dtype of the RSSM's states: autocast's on ``device_type`` (bf16 / fp16), else ``default``.
-
-    Under bf16 autocast, fp32 states made every step cast the GRU state to bf16 for its products and
-    run the gate arithmetic, concatenations and their gradients at twice the memory traffic
-    (benchmarks/results/throughput.md).
-    """
-    return autocast_dtype(device_type) or default
 
 
 def _stack(states: list[State]) -> State:

@@ -56,13 +56,13 @@ class WorldModel(nn.Module):
 
     def reward(self, feature: torch.Tensor) -> torch.Tensor:
         """Predicted reward (the symlog head's mode, symexp of its output): (...) from (..., F)."""
-        return symexp(self.reward_head(feature).squeeze(-1).float())
+        return symexp(self.reward_head(feature).squeeze(-1))
 
     def discount(self, feature: torch.Tensor) -> torch.Tensor | None:
         """Probability that the episode continues, or ``None`` without a discount head."""
         if self.discount_head is None:
             return None
-        return torch.sigmoid(self.discount_head(feature).squeeze(-1).float())
+        return torch.sigmoid(self.discount_head(feature).squeeze(-1))
 
     def loss(
         self,
@@ -83,7 +83,7 @@ class WorldModel(nn.Module):
             post, prior, config.kl_balance, config.kl_scale, config.free_bits, config.free_bits_per_element
         )
         reconstruction = self.decoder.loss(feature, target).mean()
-        reward_pred = self.reward_head(feature).squeeze(-1).float()  # symlog space; heads' outputs in fp32
+        reward_pred = self.reward_head(feature).squeeze(-1)  # symlog space; the heads' outputs are fp32
         reward_loss = F.mse_loss(reward_pred, symlog(reward))
         loss = kl_loss + reconstruction + reward_loss
         metrics = {
@@ -97,8 +97,7 @@ class WorldModel(nn.Module):
         }
         if self.discount_head is not None:
             continues = 1.0 - is_terminal.float()
-            logits = self.discount_head(feature).squeeze(-1).float()
-            discount_loss = F.binary_cross_entropy_with_logits(logits, continues)
+            discount_loss = F.binary_cross_entropy_with_logits(self.discount_head(feature).squeeze(-1), continues)
             loss = loss + discount_loss
             metrics["discount_loss"] = discount_loss.detach()
             metrics["model_loss"] = loss.detach()
