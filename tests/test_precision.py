@@ -112,6 +112,98 @@ def test_cpu_bf16_attention_matches_fp32_attention_and_its_gradients(tokens, wid
         assert (grad - ref).abs().max() < 0.05 * ref.abs().max()
 
 
+def test_cpu_half_attention_backward_is_the_gradient_of_its_forward():
+    """The hand-written attention backward against finite differences (in float64, the same code)."""
+    from sb3_mwm.common.layers import _CPUHalfAttention
+
+    torch.manual_seed(0)
+    qkv = torch.randn(2, 5, 3 * 6, dtype=torch.float64, requires_grad=True)  # 2 heads of 3
+    assert torch.autograd.gradcheck(lambda t: _CPUHalfAttention.apply(t, 2), (qkv,))
+    # and it is attention: softmax(q k^T / sqrt(d)) v per head, heads merged
+    q, k, v = qkv.detach().view(2, 5, 3, 2, 3).permute(2, 0, 3, 1, 4)
+    expected = torch.nn.functional.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(2, 5, 6)
+    torch.testing.assert_close(_CPUHalfAttention.apply(qkv.detach(), 2), expected)
+
+
+def test_bias_fused_linear_matches_autograds_linear():
+    """``linear`` (oneDNN with the bias in the product, bf16 on CPU): F.linear's values and gradients."""
+    from sb3_mwm.common import layers
+
+    if not layers._onednn_linear_works(torch.bfloat16):
+        pytest.skip("this torch build has no oneDNN fused linear ops")
+    torch.manual_seed(0)
+    leaves = [torch.randn(3, 40, 24), torch.randn(16, 24) * 0.2, torch.randn(16)]
+    grad_out = torch.randn(3, 40, 16, dtype=torch.bfloat16)
+    results = []
+    for fused in (True, False):
+        x, w, b = (t.bfloat16().requires_grad_() for t in leaves)
+        layers.CPU_FUSED_TRAINING = fused
+        try:
+            y = layers.linear(x, w, b)
+        finally:
+            layers.CPU_FUSED_TRAINING = True
+        assert (y.grad_fn.name() == "_BiasLinearBackward") == fused
+        y.backward(grad_out)
+        results.append([y.detach().float(), x.grad.float(), w.grad.float(), b.grad.float()])
+    for fused, reference in zip(*results):  # bit for bit
+        torch.testing.assert_close(fused, reference, rtol=0, atol=0)
+    with torch.no_grad():  # without autograd: the plain oneDNN op
+        assert layers.linear(*(t.bfloat16() for t in leaves)).grad_fn is None
+
+
+@pytest.mark.parametrize("width", [64, 32], ids=["head64", "head32"])
+def test_fused_cpu_bf16_training_paths_match_autograds(width, monkeypatch):
+    """Under CPU bf16 autocast the ViT trains through the fused attention and linear functions."""
+    from sb3_mwm.common import layers
+
+    if not layers._onednn_linear_works(torch.bfloat16):
+        pytest.skip("this torch build has no oneDNN fused linear ops")
+    torch.manual_seed(0)
+    vit = layers.ViT(4 * width, 2, 4)
+    x = torch.randn(6, 17, 4 * width, requires_grad=True)
+    weights = torch.randn(6, 17, 4 * width)
+    calls = []
+    attention = layers._CPUHalfAttention.apply
+    monkeypatch.setattr(layers._CPUHalfAttention, "apply", lambda *a: calls.append(1) or attention(*a))
+
+    def gradients(fused: bool):
+        monkeypatch.setattr(layers, "CPU_FUSED_TRAINING", fused)
+        vit.zero_grad()
+        x.grad = None
+        with torch.autocast("cpu", torch.bfloat16):
+            loss = (vit(x).float() * weights).mean()
+        loss.backward()
+        return [x.grad.clone()] + [p.grad.clone() for p in vit.parameters()]
+
+    eager, fused = gradients(False), gradients(True)
+    assert len(calls) == 2  # one per block, on the fused run only
+    # The same products and roundings as autograd's, bit for bit (d = 64 moves the power-of-two scale
+    # from the scores to q; d = 32 scales the scores, as autograd's path does).
+    for a, b in zip(eager, fused):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_squared_error_sum_is_the_summed_mse_and_its_gradient():
+    """The world model's token loss: ((pred - target)^2).sum(-1) in fp32, gradient in pred's dtype."""
+    from sb3_mwm.common.token_vit import _SquaredErrorSum
+
+    torch.manual_seed(0)
+    pred = torch.randn(2, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(2, 3, 4, 5, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda p: _SquaredErrorSum.apply(p, target), (pred,))
+    half = pred.detach().bfloat16().requires_grad_()
+    value = _SquaredErrorSum.apply(half, target.bfloat16())
+    expected = torch.nn.functional.mse_loss(half.float(), target.bfloat16().float(), reduction="none").sum(-1)
+    assert value.dtype == torch.float32
+    torch.testing.assert_close(value, expected, rtol=0, atol=0)
+    value.sum().backward()
+    reference = half.detach().clone().requires_grad_()
+    mse = torch.nn.functional.mse_loss(reference.float(), target.bfloat16().float(), reduction="none").sum(-1)
+    mse.sum().backward()
+    assert half.grad.dtype == torch.bfloat16
+    torch.testing.assert_close(half.grad, reference.grad, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("amp", [None, torch.bfloat16], ids=["fp32", "bf16"])
 def test_fused_cpu_inference_vit_matches_the_eager_blocks(amp, monkeypatch):
     """Without gradients on CPU, the ViT runs on oneDNN's fused linear ops: same outputs, same dtype."""

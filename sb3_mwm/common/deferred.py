@@ -16,10 +16,9 @@ the casts of trainable leaves only, so a frozen world model in imagination is ca
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from sb3_mwm.common.layers import autocast_dtype
+from sb3_mwm.common.layers import autocast_dtype, linear
 
 
 class _Pairs:
@@ -61,7 +60,7 @@ class _Step(torch.autograd.Function):
     def forward(ctx, x, token, pairs, weight, bias):
         ctx.save_for_backward(x, weight)
         ctx.pairs, ctx.token_dtype = pairs, token.dtype
-        return F.linear(x, weight, bias)
+        return linear(x, weight, bias)
 
     @staticmethod
     def backward(ctx, grad):
@@ -96,5 +95,5 @@ class StepwiseLinear:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(self.dtype)
         if self.token is None:
-            return F.linear(x, self.weight, self.bias)
+            return linear(x, self.weight, self.bias)
         return _Step.apply(x, self.token, self.pairs, self.weight, self.bias)

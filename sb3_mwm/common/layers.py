@@ -47,6 +47,62 @@ class MLP(nn.Module):
         return self.out(self.hidden(x)).float()
 
 
+CPU_FUSED_TRAINING = True
+"""Whether CPU half-precision training takes the fused paths (:func:`dense`, :class:`_CPUHalfAttention`)."""
+
+
+def dense(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)``, through :func:`linear` under CPU bf16 autocast (casting as autocast would)."""
+    if CPU_FUSED_TRAINING and x.device.type == "cpu" and autocast_dtype("cpu") == torch.bfloat16:
+        dtype = torch.bfloat16
+        bias = None if layer.bias is None else layer.bias.to(dtype)
+        return linear(x.to(dtype), layer.weight.to(dtype), bias)
+    return layer(x)
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``F.linear(x, weight, bias)``; on CPU in bf16 the bias is added inside oneDNN's product.
+
+    ``F.linear`` with a bias first writes the broadcast bias into the output, then accumulates the
+    product onto it: one more pass over the output (a third of a bf16 layer's forward time at
+    165 000 x 128 -> 512 on the development CPU). The gradients are the ones autograd forms for it.
+    """
+    if not (
+        CPU_FUSED_TRAINING
+        and bias is not None
+        and x.device.type == "cpu"
+        and x.dtype == weight.dtype == bias.dtype == torch.bfloat16
+        and not torch.compiler.is_compiling()
+        and _onednn_linear_works(torch.bfloat16)
+    ):
+        return F.linear(x, weight, bias)
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):
+        return _BiasLinear.apply(x, weight, bias)
+    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+
+
+class _BiasLinear(torch.autograd.Function):
+    """``x W^T + b`` on oneDNN with the bias fused into the product; autograd's gradients, bit for bit."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        with torch.autocast("cpu", enabled=False):
+            grad = grad.to(weight.dtype)
+            rows = grad.reshape(-1, grad.shape[-1])
+            grad_x = (rows @ weight).view(x.shape) if ctx.needs_input_grad[0] else None
+            # grad^T x, as autograd's addmm backward forms it for a transposed weight ((x^T grad)^T sums
+            # in another order)
+            grad_weight = rows.t() @ x.reshape(-1, x.shape[-1]) if ctx.needs_input_grad[1] else None
+            grad_bias = rows.sum(0) if ctx.needs_input_grad[2] else None
+        return grad_x, grad_weight, grad_bias
+
+
 class Attention(nn.Module):
     """Multi-head self-attention on ``scaled_dot_product_attention`` (fused kernels where available)."""
 
@@ -86,8 +142,79 @@ class Attention(nn.Module):
         return out.transpose(1, 2).reshape(batch, tokens, -1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        q, k, v = self.split_heads(self.qkv(x))  # (B, heads, N, D/heads) each
-        return self.proj(self.merge_heads(self.attend(q, k, v)))
+        qkv = dense(self.qkv, x)
+        if _cpu_half_attention(qkv):
+            return dense(self.proj, _CPUHalfAttention.apply(qkv, self.heads))
+        q, k, v = self.split_heads(qkv)  # (B, heads, N, D/heads) each
+        return dense(self.proj, self.merge_heads(self.attend(q, k, v)))
+
+
+def _cpu_half_attention(qkv: torch.Tensor) -> bool:
+    """Whether attention on these projections takes :class:`_CPUHalfAttention` (CPU, bf16 / fp16, eager)."""
+    return (
+        CPU_FUSED_TRAINING
+        and qkv.device.type == "cpu"
+        and qkv.dtype in (torch.bfloat16, torch.float16)
+        and not torch.compiler.is_compiling()
+    )
+
+
+class _CPUHalfAttention(torch.autograd.Function):
+    """Multi-head self-attention from the (B, N, 3D) projections to the merged (B, N, D) output.
+
+    What :meth:`Attention.attend` computes on CPU in half precision (the same roundings, bit for bit),
+    with fewer passes over memory: the backward writes dq, dk and dv straight into the layout of the
+    projections (autograd stacks them, then copies the stack into that layout), and where 1/sqrt(d)
+    is a power of two (d = 64, the paper's AE) it is applied while q is gathered into heads, exactly,
+    instead of in a pass over the N x N scores, forward and backward.
+    """
+
+    @staticmethod
+    def forward(ctx, qkv: torch.Tensor, heads: int) -> torch.Tensor:
+        batch, tokens, width = qkv.shape
+        d = width // (3 * heads)
+        scale = d**-0.5
+        fold = math.frexp(scale)[0] == 0.5  # a power of two: scaling q is exact
+        with torch.autocast("cpu", enabled=False):
+            split = qkv.view(batch, tokens, 3, heads, d).permute(2, 0, 3, 1, 4)  # (3, B, heads, N, d) view
+            if fold:  # out= makes the product contiguous (it would keep the permuted strides)
+                q = torch.mul(split[0], scale, out=qkv.new_empty(batch, heads, tokens, d)).view(-1, tokens, d)
+            else:
+                q = split[0].reshape(batch * heads, tokens, d)
+            k = split[1].reshape(batch * heads, tokens, d)
+            v = split[2].reshape(batch * heads, tokens, d)
+            scores = torch.bmm(q, k.transpose(1, 2))
+            if not fold:
+                scores.mul_(scale)
+            probs = torch.softmax(scores, -1)
+            out = torch.bmm(probs, v).view(batch, heads, tokens, d).transpose(1, 2).reshape(batch, tokens, -1)
+        ctx.save_for_backward(q, k, v, probs)
+        ctx.heads, ctx.scale, ctx.fold = heads, scale, fold
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        q, k, v, probs = ctx.saved_tensors
+        heads, scale, fold = ctx.heads, ctx.scale, ctx.fold
+        batch, tokens, width = grad.shape
+        d = width // heads
+        with torch.autocast("cpu", enabled=False):
+            grad = grad.to(v.dtype).view(batch, tokens, heads, d).transpose(1, 2).reshape(batch * heads, tokens, d)
+            grad_v = torch.bmm(probs.transpose(1, 2), grad)
+            grad_scores = torch._softmax_backward_data(torch.bmm(grad, v.transpose(1, 2)), probs, -1, probs.dtype)
+            if not fold:
+                grad_scores.mul_(scale)
+            grad_q = torch.bmm(grad_scores, k)
+            grad_k = torch.bmm(grad_scores.transpose(1, 2), q)
+            grad_qkv = grad.new_empty(batch, tokens, 3, heads, d)
+            split = grad_qkv.permute(2, 0, 3, 1, 4)
+            if fold:
+                torch.mul(grad_q.view(batch, heads, tokens, d), scale, out=split[0])
+            else:
+                split[0].copy_(grad_q.view(batch, heads, tokens, d))
+            split[1].copy_(grad_k.view(batch, heads, tokens, d))
+            split[2].copy_(grad_v.view(batch, heads, tokens, d))
+        return grad_qkv.view(batch, tokens, 3 * width), None
 
 
 class ViTBlock(nn.Module):
@@ -103,7 +230,8 @@ class ViTBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.norm1(x))
-        return x + self.mlp(self.norm2(x))
+        fc1, gelu, fc2 = self.mlp
+        return x + dense(fc2, gelu(dense(fc1, self.norm2(x))))
 
 
 class ViT(nn.Module):
@@ -206,7 +334,11 @@ def _fused_block(block: ViTBlock, x: torch.Tensor, dtype: torch.dtype) -> torch.
     """
     attn = block.attn
     qkv = _linear(block.norm1(x), attn.qkv, dtype)
-    x = _linear_add(attn.merge_heads(attn.attend(*attn.split_heads(qkv))), attn.proj, x, dtype)
+    if _cpu_half_attention(qkv):
+        heads = _CPUHalfAttention.apply(qkv, attn.heads)
+    else:
+        heads = attn.merge_heads(attn.attend(*attn.split_heads(qkv)))
+    x = _linear_add(heads, attn.proj, x, dtype)
     fc1, gelu, fc2 = block.mlp
     hidden = _linear(block.norm2(x), fc1, dtype, "gelu", gelu.approximate)
     return _linear_add(hidden, fc2, x, dtype)

@@ -126,13 +126,16 @@ class DreamerPolicy(BasePolicy):
         return torch.autocast(self.device.type, dtype=dtype)
 
     def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, T, C, H, W) uint8 frames -> (world-model inputs, reconstruction targets)."""
+        """(B, T, C, H, W) uint8 frames -> (world-model inputs, reconstruction targets), detached.
+
+        Under amp they may be in the autocast dtype (MWM's AE features).
+        """
         raise NotImplementedError
 
     def embed_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """(B, T, C, H, W) uint8 frames -> (B, T, E) RSSM embeddings (no gradient)."""
         with torch.no_grad():
-            return self.world_model.encoder(self.model_inputs(frames)[0])
+            return self.world_model.encoder(self.model_inputs(frames)[0].float())
 
     def decode_pixels(self, feature: torch.Tensor) -> torch.Tensor:
         """(..., F) RSSM features -> (..., C, H, W) predicted frames in [0, 1] (for visualisation)."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from sb3_mwm.common.config import MWMConfig
@@ -94,5 +93,27 @@ class FeatureDecoder(nn.Module):
 
     def loss(self, feature: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """(B, T) squared errors against the detached (B, T, N, D) targets."""
-        # mse_loss: one fused kernel each way instead of sub, pow, and their backward (same values).
-        return F.mse_loss(self(feature).float(), target.float(), reduction="none").sum(-1).mean(-1)
+        return _SquaredErrorSum.apply(self(feature), target).mean(-1)
+
+
+class _SquaredErrorSum(torch.autograd.Function):
+    """``((pred - target) ** 2).sum(-1)`` in fp32, the target detached, with fewer passes over memory.
+
+    The values and gradients of ``F.mse_loss(pred.float(), target.float(), reduction="none").sum(-1)``,
+    bit for bit: the (B, T, N, D) difference is formed once in fp32 and kept for the backward, which
+    writes the prediction's gradient in its own dtype in one pass (``mse_loss``'s backward wrote an fp32
+    gradient, then autograd cast it), and a bf16 target is read as it is, not copied to fp32 first.
+    """
+
+    @staticmethod
+    def forward(ctx, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        diff = pred.to(torch.promote_types(pred.dtype, torch.float32)) - target  # fp32 (fp64 stays)
+        ctx.save_for_backward(diff)
+        ctx.dtype = pred.dtype
+        return (diff * diff).sum(-1)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (diff,) = ctx.saved_tensors
+        grad_pred = diff.new_empty(diff.shape, dtype=ctx.dtype)
+        return torch.mul(diff, (2 * grad).unsqueeze(-1), out=grad_pred), None

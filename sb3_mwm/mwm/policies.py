@@ -63,7 +63,9 @@ class MWMPolicy(DreamerPolicy):
     def model_inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         lead = frames.shape[:2]
         with torch.no_grad(), self.autocast():
-            tokens = self.autoencoder.features(frames.flatten(0, 1)).float()  # (B*T, N, D), detached
+            # In the autocast dtype under amp: the token encoder reads them as they are and the loss
+            # forms its fp32 differences from them (an fp32 copy here cost two passes over them).
+            tokens = self.autoencoder.features(frames.flatten(0, 1))  # (B*T, N, D), detached
         tokens = tokens.view(*lead, *tokens.shape[1:])
         if self.config.wm_input == "cls":
             tokens = tokens[..., :1, :]  # (B, T, 1, D)
