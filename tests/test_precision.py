@@ -183,27 +183,6 @@ def test_fused_cpu_bf16_training_paths_match_autograds(width, monkeypatch):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_squared_error_sum_is_the_summed_mse_and_its_gradient():
-    """The world model's token loss: ((pred - target)^2).sum(-1) in fp32, gradient in pred's dtype."""
-    from sb3_mwm.common.token_vit import _SquaredErrorSum
-
-    torch.manual_seed(0)
-    pred = torch.randn(2, 3, 4, 5, dtype=torch.float64, requires_grad=True)
-    target = torch.randn(2, 3, 4, 5, dtype=torch.float64)
-    assert torch.autograd.gradcheck(lambda p: _SquaredErrorSum.apply(p, target), (pred,))
-    half = pred.detach().bfloat16().requires_grad_()
-    value = _SquaredErrorSum.apply(half, target.bfloat16())
-    expected = torch.nn.functional.mse_loss(half.float(), target.bfloat16().float(), reduction="none").sum(-1)
-    assert value.dtype == torch.float32
-    torch.testing.assert_close(value, expected, rtol=0, atol=0)
-    value.sum().backward()
-    reference = half.detach().clone().requires_grad_()
-    mse = torch.nn.functional.mse_loss(reference.float(), target.bfloat16().float(), reduction="none").sum(-1)
-    mse.sum().backward()
-    assert half.grad.dtype == torch.bfloat16
-    torch.testing.assert_close(half.grad, reference.grad, rtol=0, atol=0)
-
-
 @pytest.mark.parametrize("amp", [None, torch.bfloat16], ids=["fp32", "bf16"])
 def test_fused_cpu_inference_vit_matches_the_eager_blocks(amp, monkeypatch):
     """Without gradients on CPU, the ViT runs on oneDNN's fused linear ops: same outputs, same dtype."""

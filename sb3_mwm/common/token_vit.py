@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sb3_mwm.common.config import MWMConfig
@@ -93,27 +94,7 @@ class FeatureDecoder(nn.Module):
 
     def loss(self, feature: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """(B, T) squared errors against the detached (B, T, N, D) targets."""
-        return _SquaredErrorSum.apply(self(feature), target).mean(-1)
-
-
-class _SquaredErrorSum(torch.autograd.Function):
-    """``((pred - target) ** 2).sum(-1)`` in fp32, the target detached, with fewer passes over memory.
-
-    The values and gradients of ``F.mse_loss(pred.float(), target.float(), reduction="none").sum(-1)``,
-    bit for bit: the (B, T, N, D) difference is formed once in fp32 and kept for the backward, which
-    writes the prediction's gradient in its own dtype in one pass (``mse_loss``'s backward wrote an fp32
-    gradient, then autograd cast it), and a bf16 target is read as it is, not copied to fp32 first.
-    """
-
-    @staticmethod
-    def forward(ctx, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        diff = pred.to(torch.promote_types(pred.dtype, torch.float32)) - target  # fp32 (fp64 stays)
-        ctx.save_for_backward(diff)
-        ctx.dtype = pred.dtype
-        return (diff * diff).sum(-1)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (diff,) = ctx.saved_tensors
-        grad_pred = diff.new_empty(diff.shape, dtype=ctx.dtype)
-        return torch.mul(diff, (2 * grad).unsqueeze(-1), out=grad_pred), None
+        # mse_loss: one fused kernel each way instead of sub, pow, and their backward (same values). A
+        # custom function keeping the fp32 difference for a one-pass backward was slower (123 vs 94 ms at
+        # the paper's 50 x 50 x 65 x 256, bf16 targets): it adds a pass to the forward.
+        return F.mse_loss(self(feature).float(), target.float(), reduction="none").sum(-1).mean(-1)
