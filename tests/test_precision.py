@@ -151,7 +151,7 @@ def test_bias_fused_linear_matches_autograds_linear():
         assert layers.linear(*(t.bfloat16() for t in leaves)).grad_fn is None
 
 
-@pytest.mark.parametrize("width", [64, 32], ids=["head64", "head32"])
+@pytest.mark.parametrize("width", [64, 16, 32], ids=["head64", "head16", "head32"])
 def test_fused_cpu_bf16_training_paths_match_autograds(width, monkeypatch):
     """Under CPU bf16 autocast the ViT trains through the fused attention and linear functions."""
     from sb3_mwm.common import layers
@@ -166,21 +166,34 @@ def test_fused_cpu_bf16_training_paths_match_autograds(width, monkeypatch):
     attention = layers._CPUHalfAttention.apply
     monkeypatch.setattr(layers._CPUHalfAttention, "apply", lambda *a: calls.append(1) or attention(*a))
 
-    def gradients(fused: bool):
+    def gradients(fused: bool, amp: bool = True):
         monkeypatch.setattr(layers, "CPU_FUSED_TRAINING", fused)
         vit.zero_grad()
         x.grad = None
-        with torch.autocast("cpu", torch.bfloat16):
+        with torch.autocast("cpu", torch.bfloat16, enabled=amp):
             loss = (vit(x).float() * weights).mean()
         loss.backward()
         return [x.grad.clone()] + [p.grad.clone() for p in vit.parameters()]
 
     eager, fused = gradients(False), gradients(True)
     assert len(calls) == 2  # one per block, on the fused run only
-    # The same products and roundings as autograd's, bit for bit (d = 64 moves the power-of-two scale
-    # from the scores to q; d = 32 scales the scores, as autograd's path does).
-    for a, b in zip(eager, fused):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    if width != 32:
+        # 1/sqrt(d) a power of two (the paper's AE, the tiny preset): the same products and roundings
+        # as autograd's path, bit for bit, although the scale is applied inside the products.
+        for a, b in zip(eager, fused):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        return
+    # d = 32: the fused path rounds the scaled scores and dq, dk once instead of twice; the rest of bf16's
+    # rounding dominates, so its gradients are as close to fp32's as autograd's bf16 path (measured:
+    # summed relative deviations 0.196 against 0.197, per tensor 0.87-1.13 times autograd's).
+    exact = gradients(False, amp=False)
+    deviation = {"eager": 0.0, "fused": 0.0}
+    for a, b, ref in zip(eager, fused, exact):
+        assert (b - ref).norm() <= 1.3 * (a - ref).norm() + 1e-12
+        assert (b - a).abs().max() <= 0.05 * ref.abs().max()
+        deviation["eager"] += ((a - ref).norm() / ref.norm()).item()
+        deviation["fused"] += ((b - ref).norm() / ref.norm()).item()
+    assert deviation["fused"] <= 1.05 * deviation["eager"]
 
 
 @pytest.mark.parametrize("amp", [None, torch.bfloat16], ids=["fp32", "bf16"])

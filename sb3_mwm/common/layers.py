@@ -162,11 +162,13 @@ def _cpu_half_attention(qkv: torch.Tensor) -> bool:
 class _CPUHalfAttention(torch.autograd.Function):
     """Multi-head self-attention from the (B, N, 3D) projections to the merged (B, N, D) output.
 
-    What :meth:`Attention.attend` computes on CPU in half precision (the same roundings, bit for bit),
-    with fewer passes over memory: the backward writes dq, dk and dv straight into the layout of the
-    projections (autograd stacks them, then copies the stack into that layout), and where 1/sqrt(d)
-    is a power of two (d = 64, the paper's AE) it is applied while q is gathered into heads, exactly,
-    instead of in a pass over the N x N scores, forward and backward.
+    What :meth:`Attention.attend` computes on CPU in half precision, with fewer passes over memory:
+    1/sqrt(d) is applied inside the score product (``baddbmm``'s alpha, on the fp32 accumulator) and
+    inside the backward's dq and dk products, instead of in passes over the N x N scores and their
+    gradient; and the backward writes dq, dk and dv straight into the layout of the projections
+    (autograd stacks them, then copies the stack into that layout). Where 1/sqrt(d) is a power of two
+    (d = 16, 64: the tiny preset, the paper's AE) every value is :meth:`Attention.attend`'s bit for
+    bit; otherwise (d = 32) the scores and dq, dk are rounded once instead of twice.
     """
 
     @staticmethod
@@ -174,46 +176,32 @@ class _CPUHalfAttention(torch.autograd.Function):
         batch, tokens, width = qkv.shape
         d = width // (3 * heads)
         scale = d**-0.5
-        fold = math.frexp(scale)[0] == 0.5  # a power of two: scaling q is exact
         with torch.autocast("cpu", enabled=False):
             split = qkv.view(batch, tokens, 3, heads, d).permute(2, 0, 3, 1, 4)  # (3, B, heads, N, d) view
-            if fold:  # out= makes the product contiguous (it would keep the permuted strides)
-                q = torch.mul(split[0], scale, out=qkv.new_empty(batch, heads, tokens, d)).view(-1, tokens, d)
-            else:
-                q = split[0].reshape(batch * heads, tokens, d)
-            k = split[1].reshape(batch * heads, tokens, d)
-            v = split[2].reshape(batch * heads, tokens, d)
-            scores = torch.bmm(q, k.transpose(1, 2))
-            if not fold:
-                scores.mul_(scale)
+            q, k, v = (split[i].reshape(batch * heads, tokens, d) for i in range(3))
+            scores = q.new_empty(batch * heads, tokens, tokens).baddbmm_(q, k.transpose(1, 2), beta=0, alpha=scale)
             probs = torch.softmax(scores, -1)
             out = torch.bmm(probs, v).view(batch, heads, tokens, d).transpose(1, 2).reshape(batch, tokens, -1)
         ctx.save_for_backward(q, k, v, probs)
-        ctx.heads, ctx.scale, ctx.fold = heads, scale, fold
+        ctx.heads, ctx.scale = heads, scale
         return out
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         q, k, v, probs = ctx.saved_tensors
-        heads, scale, fold = ctx.heads, ctx.scale, ctx.fold
+        heads, scale = ctx.heads, ctx.scale
         batch, tokens, width = grad.shape
         d = width // heads
         with torch.autocast("cpu", enabled=False):
             grad = grad.to(v.dtype).view(batch, tokens, heads, d).transpose(1, 2).reshape(batch * heads, tokens, d)
             grad_v = torch.bmm(probs.transpose(1, 2), grad)
             grad_scores = torch._softmax_backward_data(torch.bmm(grad, v.transpose(1, 2)), probs, -1, probs.dtype)
-            if not fold:
-                grad_scores.mul_(scale)
-            grad_q = torch.bmm(grad_scores, k)
-            grad_k = torch.bmm(grad_scores.transpose(1, 2), q)
+            grad_q = torch.empty_like(q).baddbmm_(grad_scores, k, beta=0, alpha=scale)
+            grad_k = torch.empty_like(k).baddbmm_(grad_scores.transpose(1, 2), q, beta=0, alpha=scale)
             grad_qkv = grad.new_empty(batch, tokens, 3, heads, d)
             split = grad_qkv.permute(2, 0, 3, 1, 4)
-            if fold:
-                torch.mul(grad_q.view(batch, heads, tokens, d), scale, out=split[0])
-            else:
-                split[0].copy_(grad_q.view(batch, heads, tokens, d))
-            split[1].copy_(grad_k.view(batch, heads, tokens, d))
-            split[2].copy_(grad_v.view(batch, heads, tokens, d))
+            for i, part in enumerate((grad_q, grad_k, grad_v)):
+                split[i].copy_(part.view(batch, heads, tokens, d))
         return grad_qkv.view(batch, tokens, 3 * width), None
 
 
