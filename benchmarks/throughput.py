@@ -36,22 +36,57 @@ from sb3_mwm.benchmarking import environment_record
 from sb3_mwm.common.policies import AMP_DTYPES, COMPILE_MODES
 
 
-def _register_onednn_linear_flops() -> None:
-    """Teach ``FlopCounterMode`` the oneDNN linear ops of the fused CPU inference ViT (it skips unknown ops)."""
-    from torch.utils.flop_counter import flop_registry
+def _register_flop_formulas() -> None:
+    """Teach ``FlopCounterMode`` the products it skips here (it counts unknown ops as zero FLOPs).
+
+    The oneDNN linear ops of the fused CPU ViT paths; the in-place ``baddbmm_`` of the CPU
+    half-precision attention (scores, dq, dk); and PyTorch's CPU flash attention, which fp32 attention
+    takes on CPU. Attention is counted as the model's products (two forward, four backward), as for
+    the bf16 path's explicit products: the flash kernel's recomputation of the scores in its backward
+    is not model work, so every attention path counts the same FLOPs.
+    """
+    from torch.utils.flop_counter import flop_registry, sdpa_flop_count
 
     packet = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
-    if packet is None or packet in flop_registry:
-        return
+    if packet is not None and packet not in flop_registry:
 
-    @register_flop_formula(packet)
-    def _linear_pointwise_flop(x_shape, second, third, *args, out_shape=None, **kwargs) -> int:
-        # (X, W, B, attr, ...) or, for the ``binary`` overload, (X, other, W, B, attr).
-        weight = third if third is not None and len(third) == 2 else second
-        return 2 * math.prod(x_shape[:-1]) * weight[0] * weight[1]
+        @register_flop_formula(packet)
+        def _linear_pointwise_flop(x_shape, second, third, *args, out_shape=None, **kwargs) -> int:
+            # (X, W, B, attr, ...) or, for the ``binary`` overload, (X, other, W, B, attr).
+            weight = third if third is not None and len(third) == 2 else second
+            return 2 * math.prod(x_shape[:-1]) * weight[0] * weight[1]
+
+    if torch.ops.aten.baddbmm_ not in flop_registry:
+
+        @register_flop_formula(torch.ops.aten.baddbmm_)
+        def _baddbmm_inplace_flop(self_shape, a_shape, b_shape, out_shape=None, **kwargs) -> int:
+            (batch, m, k), n = a_shape, b_shape[-1]
+            return 2 * batch * m * k * n
+
+    forward = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+    if forward is not None and forward not in flop_registry:
+
+        @register_flop_formula(forward)
+        def _cpu_flash_attention_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+            return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+    backward = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu_backward", None)
+    if backward is not None and backward not in flop_registry:
+
+        @register_flop_formula(backward)
+        def _cpu_flash_attention_backward_flop(grad_shape, query_shape, key_shape, value_shape, *args, **kwargs) -> int:
+            return attention_backward_flop(query_shape, key_shape, value_shape)
 
 
-_register_onednn_linear_flops()
+def attention_backward_flop(query_shape, key_shape, value_shape) -> int:
+    """FLOPs of attention's backward products for (B, heads, N, d) q, k, v: dv, dp, dq, dk (no recompute)."""
+    *batch, queries, d = query_shape
+    keys, d_v = key_shape[-2], value_shape[-1]
+    rows = math.prod(batch)
+    return 2 * rows * (2 * queries * keys * d_v + 2 * queries * keys * d)
+
+
+_register_flop_formulas()
 
 ACTION_REPEAT = 2  # env steps per policy step in every suite's protocol (SPEC)
 
@@ -226,7 +261,9 @@ def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], 
 
 # Matrix multiplications (leaf ops) and fused attention in a CPU profile; convolutions are taken whole
 # (``aten::convolution`` and ``aten::convolution_backward`` with everything they call).
-MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "mkldnn::_linear_pointwise"})
+MATMUL_OPS = frozenset(
+    {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::baddbmm_", "mkldnn::_linear_pointwise"}
+)
 ATTENTION_OPS = frozenset(
     {"aten::_scaled_dot_product_flash_attention_for_cpu", "aten::_scaled_dot_product_flash_attention_for_cpu_backward"}
 )
@@ -244,10 +281,19 @@ def _matmul_shape(name: str, shapes: list) -> tuple[int, int, int, int] | None:
     if name in ("aten::mm", "aten::addmm") and len(mats) >= 2:
         (m, k), (_, n) = mats[-2][-2:], mats[-1][-2:]
         return 1, m, k, n
-    if name in ("aten::bmm", "aten::baddbmm") and len(mats) >= 2:
+    if name in ("aten::bmm", "aten::baddbmm", "aten::baddbmm_") and len(mats) >= 2:
         (b, m, k), (_, _, n) = mats[-2][-3:], mats[-1][-3:]
         return b, m, k, n
     return None
+
+
+def _attention_flop(name: str, shapes: list) -> int:
+    """FLOPs of a CPU flash-attention op (forward: q, k, v, ...; backward: grad, q, k, v, ...), as counted."""
+    if name.endswith("_backward"):
+        return attention_backward_flop(shapes[1], shapes[2], shapes[3])
+    from torch.utils.flop_counter import sdpa_flop_count
+
+    return sdpa_flop_count(shapes[0], shapes[1], shapes[2])
 
 
 def _convolution_flop(name: str, shapes: list, args: list) -> int:
@@ -279,8 +325,8 @@ def product_breakdown(model) -> dict[str, dict]:
     convolutions with all they call, fused attention) are split into the forward ones, the backward
     matrix products that reduce over the rows (inner dimension larger than both outer ones: the weight
     gradients of the large layers) and the other backward ones (input gradients; convolutions'
-    backward, which computes both). TFLOP count matrix products and convolutions (as
-    ``FlopCounterMode`` does); fused attention is timed only.
+    backward, which computes both). TFLOP count matrix products, convolutions and fused attention, as
+    ``FlopCounterMode`` counts them here (:func:`_register_flop_formulas`).
     """
     if model.device.type != "cpu":
         raise ValueError(PRODUCTS_ON_CPU_ONLY)
@@ -303,7 +349,9 @@ def product_breakdown(model) -> dict[str, dict]:
         elif event.name in MATMUL_OPS and convolution is None:
             shape = _matmul_shape(event.name, event.input_shapes)
             flop = 2 * math.prod(shape) if shape is not None else 0
-        elif convolution is None and event.name not in ATTENTION_OPS:
+        elif event.name in ATTENTION_OPS and convolution is None:
+            flop = _attention_flop(event.name, event.input_shapes)
+        elif convolution is None:
             continue  # not a product
         if not backward:
             kind = "forward"

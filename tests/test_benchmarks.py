@@ -228,8 +228,34 @@ def test_throughput_counts_the_fused_inference_vits_flops(throughput):
     assert counts[0] == counts[1] >= linear  # (torch 2.13 counts no CPU flash attention: == linear)
 
 
-@pytest.mark.parametrize("algo", ["mwm", "dreamerv2"])
-def test_throughput_product_breakdown_splits_each_update(throughput, algo, capsys):
+def test_throughput_counts_every_attention_paths_products(throughput):
+    """Fp32 attention (CPU flash kernel) and the bf16 path (bmm, in-place baddbmm_) count the same FLOPs.
+
+    FlopCounterMode counts ops without a formula as zero: the benchmark registers the ones it skips.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from sb3_mwm.common.layers import ViT
+
+    vit = ViT(32, 1, 2)
+    x = torch.randn(3, 17, 32)
+    model = 2 * 3 * 17 * 32 * (96 + 32 + 2 * 128)  # the block's dense layers
+    attention = 2 * 3 * 2 * (17 * 17 * 16 * 2)  # scores and output, per head
+    counts = {}
+    for amp in ("none", "bf16"):
+        with torch.autocast("cpu", torch.bfloat16, enabled=amp == "bf16"):
+            vit(x).float().sum().backward()  # the first bf16 call probes oneDNN once (96 FLOPs of its own)
+            with FlopCounterMode(display=False) as forward:
+                out = vit(x.requires_grad_(True))
+            with FlopCounterMode(display=False) as backward:
+                out.float().sum().backward()
+        counts[amp] = forward.get_total_flops(), backward.get_total_flops()
+    # Backward: two products per dense layer, four per attention (dv, dp, dq, dk; no recomputation).
+    assert counts["none"] == counts["bf16"] == (model + attention, 2 * model + 2 * attention)
+
+
+@pytest.mark.parametrize(("algo", "amp"), [("mwm", "none"), ("mwm", "bf16"), ("dreamerv2", "none")])
+def test_throughput_product_breakdown_splits_each_update(throughput, algo, amp, capsys):
     """--products: every update's scope holds its own forward and backward products, FLOPs as counted."""
     import argparse
     from collections import defaultdict
@@ -245,7 +271,7 @@ def test_throughput_product_breakdown_splits_each_update(throughput, algo, capsy
         episode_length=40,
         no_tune_malloc=False,
     )
-    model = throughput.build(algo, "none", args)
+    model = throughput.build(algo, amp, args)
     model._train_iteration(defaultdict(float))
     breakdown = throughput.product_breakdown(model)
     parts = ["ae", "wm", "ac"] if algo == "mwm" else ["wm", "ac"]
@@ -265,7 +291,7 @@ def test_throughput_product_breakdown_splits_each_update(throughput, algo, capsy
         model._train_iteration(defaultdict(float))
     counted = sum(breakdown[p][k]["tflop"] for p in breakdown for k in ("forward", "backward_weight", "backward_other"))
     assert counted == pytest.approx(counter.get_total_flops() / 1e12, rel=1e-3)
-    throughput._print_products((algo, "none"), breakdown)
+    throughput._print_products((algo, amp), breakdown)
     assert "bwd weight" in capsys.readouterr().out
 
 
