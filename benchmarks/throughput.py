@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
-from torch.utils.flop_counter import FlopCounterMode, register_flop_formula
+from torch.utils.flop_counter import FlopCounterMode, bmm_flop, flop_registry, register_flop_formula, sdpa_flop_count
 
 from sb3_mwm import MWM, DreamerV2
 from sb3_mwm.benchmarking import environment_record
@@ -45,8 +45,6 @@ def _register_flop_formulas() -> None:
     the bf16 path's explicit products: the flash kernel's recomputation of the scores in its backward
     is not model work, so every attention path counts the same FLOPs.
     """
-    from torch.utils.flop_counter import flop_registry, sdpa_flop_count
-
     packet = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
     if packet is not None and packet not in flop_registry:
 
@@ -60,8 +58,7 @@ def _register_flop_formulas() -> None:
 
         @register_flop_formula(torch.ops.aten.baddbmm_)
         def _baddbmm_inplace_flop(self_shape, a_shape, b_shape, out_shape=None, **kwargs) -> int:
-            (batch, m, k), n = a_shape, b_shape[-1]
-            return 2 * batch * m * k * n
+            return bmm_flop(a_shape, b_shape)
 
     forward = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
     if forward is not None and forward not in flop_registry:
@@ -75,15 +72,8 @@ def _register_flop_formulas() -> None:
 
         @register_flop_formula(backward)
         def _cpu_flash_attention_backward_flop(grad_shape, query_shape, key_shape, value_shape, *args, **kwargs) -> int:
-            return attention_backward_flop(query_shape, key_shape, value_shape)
-
-
-def attention_backward_flop(query_shape, key_shape, value_shape) -> int:
-    """FLOPs of attention's backward products for (B, heads, N, d) q, k, v: dv, dp, dq, dk (no recompute)."""
-    *batch, queries, d = query_shape
-    keys, d_v = key_shape[-2], value_shape[-1]
-    rows = math.prod(batch)
-    return 2 * rows * (2 * queries * keys * d_v + 2 * queries * keys * d)
+            # dv and dp mirror the forward's p v, dq and dk its q k^T: twice the forward's products.
+            return 2 * sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
 _register_flop_formulas()
@@ -290,9 +280,7 @@ def _matmul_shape(name: str, shapes: list) -> tuple[int, int, int, int] | None:
 def _attention_flop(name: str, shapes: list) -> int:
     """FLOPs of a CPU flash-attention op (forward: q, k, v, ...; backward: grad, q, k, v, ...), as counted."""
     if name.endswith("_backward"):
-        return attention_backward_flop(shapes[1], shapes[2], shapes[3])
-    from torch.utils.flop_counter import sdpa_flop_count
-
+        return 2 * sdpa_flop_count(shapes[1], shapes[2], shapes[3])
     return sdpa_flop_count(shapes[0], shapes[1], shapes[2])
 
 

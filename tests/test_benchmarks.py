@@ -225,7 +225,7 @@ def test_throughput_counts_the_fused_inference_vits_flops(throughput):
             vit(x)
         counts.append(counter.get_total_flops())
     linear = 2 * 3 * 17 * 2 * (32 * 96 + 32 * 32 + 2 * 32 * 128)  # qkv, proj, fc1, fc2 in 2 blocks
-    assert counts[0] == counts[1] >= linear  # (torch 2.13 counts no CPU flash attention: == linear)
+    assert counts[0] == counts[1] >= linear  # (the rest is attention, counted by the benchmark's formulas)
 
 
 def test_throughput_counts_every_attention_paths_products(throughput):
