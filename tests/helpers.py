@@ -1,5 +1,7 @@
 """Small builders shared by the tests."""
 
+import os
+
 import numpy as np
 import torch
 from gymnasium import spaces
@@ -8,13 +10,16 @@ from sb3_mwm.common.config import get_config
 
 OBS_SPACE = spaces.Box(0, 255, (3, 64, 64), np.uint8)
 ACTION_SPACE = spaces.Box(-1, 1, (4,), np.float32)
+# Where the device-aware tests (tests/test_precision.py) build their policies: benchmarks/gpu_check.py
+# sets it to run them on a GPU; CI leaves the CPU.
+TEST_DEVICE = torch.device(os.environ.get("SB3_MWM_TEST_DEVICE", "cpu"))
 
 
 def tiny_config(**overrides):
     return get_config("tiny", **overrides)
 
 
-def random_batch(batch=3, length=5, action_dim=4, seed=0):
+def random_batch(batch=3, length=5, action_dim=4, seed=0, device="cpu"):
     generator = torch.Generator().manual_seed(seed)
     data = {
         "observation": torch.randint(0, 256, (batch, length, 3, 64, 64), dtype=torch.uint8, generator=generator),
@@ -24,4 +29,4 @@ def random_batch(batch=3, length=5, action_dim=4, seed=0):
         "is_terminal": torch.zeros(batch, length),
     }
     data["is_first"][:, 0] = 1
-    return data
+    return {key: value.to(device) for key, value in data.items()}

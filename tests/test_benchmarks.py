@@ -318,3 +318,42 @@ def test_throughput_matmul_shapes_and_products_flag(throughput):
     assert flop("aten::convolution_backward", backward, [*args, [False, True, True]]) == 2 * 2 * 4 * 16 * 27
     with pytest.raises(SystemExit):
         throughput.main(["--preset", "tiny", "--device", "cuda", "--products"])
+
+
+@pytest.fixture
+def gpu_check(monkeypatch):
+    """``benchmarks/gpu_check.py`` as a module."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import gpu_check
+
+    return gpu_check
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
+def test_gpu_check_refuses_a_machine_without_cuda(gpu_check, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        gpu_check.main(["--out", str(tmp_path)])
+    assert "no CUDA device" in capsys.readouterr().err and not any(tmp_path.iterdir())
+
+
+def test_gpu_check_runs_its_steps_on_the_cpu_and_records_them(gpu_check, tmp_path, capsys):
+    # What a GPU session runs in one call, here on the CPU: the short learn runs (the precision tests
+    # and throughput.py have tests of their own), each in its own process, with carried wheels unpacked.
+    wheels = tmp_path / "wheels"
+    wheels.mkdir()
+    import zipfile
+
+    with zipfile.ZipFile(wheels / "marker-1.0-py3-none-any.whl", "w") as archive:
+        archive.writestr("gpu_check_marker.py", "")
+    out = tmp_path / "out"
+    args = ["--out", str(out), "--device", "cpu", "--learn-steps", "40", "--wheels", str(wheels), "--site"]
+    args.append(str(tmp_path / "site"))
+    assert gpu_check.main([*args, "--skip", "tests", "throughput", "compile"]) == 0
+    record = json.loads((out / "gpu_check.json").read_text())
+    assert [step["name"] for step in record["steps"]] == ["learn-none", "learn-bf16"]
+    for step in record["steps"]:
+        assert step["status"] == "passed", step["output_tail"]
+        assert "save -> load -> identical actions" in step["output_tail"] and "<LEARN_CHECK>" in step["command"]
+    assert record["device"] == "cpu" and "torch" in record["versions"]
+    assert (tmp_path / "site" / "gpu_check_marker.py").exists()
+    assert "learn-bf16             passed" in capsys.readouterr().out

@@ -9,7 +9,7 @@ import torch
 from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 from sb3_mwm.mwm.policies import MWMPolicy
-from tests.helpers import ACTION_SPACE, OBS_SPACE, random_batch, tiny_config
+from tests.helpers import ACTION_SPACE, OBS_SPACE, TEST_DEVICE, random_batch, tiny_config
 
 
 def policy_losses_finite(metrics):
@@ -18,8 +18,8 @@ def policy_losses_finite(metrics):
 
 def _losses(policy_class, overrides, seed=0, **options):
     torch.manual_seed(seed)
-    policy = policy_class(OBS_SPACE, ACTION_SPACE, config=tiny_config(**overrides, **options))
-    batch = random_batch(batch=2, length=6)
+    policy = policy_class(OBS_SPACE, ACTION_SPACE, config=tiny_config(**overrides, **options)).to(TEST_DEVICE)
+    batch = random_batch(batch=2, length=6, device=TEST_DEVICE)
     out = {}
     if hasattr(policy, "autoencoder"):
         torch.manual_seed(seed + 1)  # the same masks in every configuration
@@ -74,8 +74,8 @@ def test_compiled_matches_eager():
 
 
 def test_fp16_scales_the_losses_and_needs_cuda():
-    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(amp="fp16"))
-    batch = random_batch(batch=2, length=6)
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(amp="fp16")).to(TEST_DEVICE)
+    batch = random_batch(batch=2, length=6, device=TEST_DEVICE)
     policy.world_model_update(batch)
     policy.check_finite()
     assert policy.model_optimizer.scaler is not None and policy.ae_optimizer.grad_scaling
