@@ -9,21 +9,23 @@ beforehand where a registry is reachable::
     pip download --no-deps -d .gpu_wheels stable-baselines3==2.9.2 gymnasium==1.4.0 farama-notifications==0.0.6
 
 and unpacked onto ``PYTHONPATH`` with the repository (nothing is installed). Then one command, with
-``.gpu_wheels`` carried: ``MUJOCO_GL=egl python benchmarks/gpu_check.py --out $OUT``. In order, each
-step in its own process with its share of ``--budget-s``, so that a failure or an overrun still
-leaves the other steps' results:
+``.gpu_wheels`` carried: ``MUJOCO_GL=egl python benchmarks/gpu_check.py --out $OUT``. Each step runs in
+its own process, with the smaller of its cap and what is left of ``--budget-s``, so that a failure
+or an overrun still leaves the other steps' results:
 
-1. the precision tests (``tests/test_precision.py``) on the device (``SB3_MWM_TEST_DEVICE``): bf16 /
+1. ``benchmarks/throughput.py`` at paper size, eager fp32 / bf16 / fp16 in one process (the JSON a
+   GPU session is lent for, so it goes first);
+2. the precision tests (``tests/test_precision.py``) on the device (``SB3_MWM_TEST_DEVICE``): bf16 /
    fp16 autocast and ``torch.compile`` compute eager fp32's losses within their precision;
-2. a short tiny-preset ``learn`` of MWM and DreamerV2 on the pixel point mass per precision (fp32,
+3. a short tiny-preset ``learn`` of MWM and DreamerV2 on the pixel point mass per precision (fp32,
    bf16, fp16 with its GradScalers, and bf16 with CUDA-graph compilation), the replay on the device,
    then save -> load -> identical deterministic actions;
-3. ``benchmarks/throughput.py`` at paper size: eager fp32 / bf16 / fp16 in one process, then bf16
-   under ``torch.compile`` (``reduce-overhead``: CUDA graphs), each writing its JSON.
+4. ``throughput.py`` again, bf16 under ``torch.compile`` (``reduce-overhead``: CUDA graphs).
 
-Writes ``gpu_check.json`` (each step's status, seconds and output tail, and the environment) and the
-throughput JSONs into ``--out``, prints a summary, and exits non-zero if a step did not pass.
-``--device cpu`` runs the same steps on the CPU (fp16 and the CUDA-graph run left out).
+Writes ``gpu_check.json`` (each step's status, seconds and output tail, and the environment;
+rewritten after every step) and the throughput JSONs into ``--out``, prints a summary, and exits
+non-zero if a step did not pass. ``--device cpu`` runs the same steps on the CPU (fp16 and the
+CUDA-graph run left out).
 """
 
 from __future__ import annotations
@@ -137,40 +139,47 @@ def main(argv=None) -> int:
     throughput = [python, "benchmarks/throughput.py", "--algos", "mwm", "dreamerv2", "--preset", args.preset]
     throughput += ["--iterations", str(args.iterations), "--device", args.device]
     amps = ["none", "bf16", "fp16"] if cuda else ["none", "bf16"]
-    # (name, command, share of the budget): the throughput runs last, the compiled one at the very end.
-    learn = [(amp, "none", 0.05) for amp in amps] + ([("bf16", "reduce-overhead", 0.12)] if cuda else [])
+    # (name, command, cap as a share of the budget). The eager throughput, the result a GPU session is
+    # for, runs first; the compiled one, whose compilation may take longest, last. Each step gets
+    # the smaller of its cap and what is left, and the record is rewritten after every step, so a
+    # command killed from outside still leaves what was done.
+    learn = [(amp, "none", 0.08) for amp in amps] + ([("bf16", "reduce-overhead", 0.15)] if cuda else [])
     steps = [
-        ("tests", [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_precision.py"], 0.12),
+        ("throughput", throughput + ["--amp", *amps, "--json", str(out / "throughput_eager.json")], 0.5),
+        ("tests", [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_precision.py"], 0.2),
         *(
             (
                 f"learn-{amp}" + ("-compiled" if mode != "none" else ""),
                 [python, "-c", LEARN_CHECK, args.device, amp, mode, str(args.learn_steps)],
-                share,
+                cap,
             )
-            for amp, mode, share in learn
+            for amp, mode, cap in learn
         ),
-        ("throughput", throughput + ["--amp", *amps, "--json", str(out / "throughput_eager.json")], 0.33),
         (
             "compile",
             throughput
             + ["--amp", "bf16", "--compile", "--compile-mode", "reduce-overhead" if cuda else "default"]
             + ["--json", str(out / "throughput_compiled_bf16.json")],
-            0.25,
+            1.0,
         ),
     ]
-    skipped = {"learn" if name.startswith("learn") else name for name, _, _ in steps} & set(args.skip)
-    results = []
-    for name, command, share in steps:
-        if ("learn" if name.startswith("learn") else name) in skipped:
-            continue
-        results.append(_step(name, command, max(30.0, share * args.budget_s), env))
     sys.path[:0] = env["PYTHONPATH"].split(os.pathsep)  # this process too reads the versions
     from sb3_mwm.benchmarking import environment_record
 
-    record = {"steps": results, **environment_record(args.device, args.preset)}
+    record = {"steps": [], "budget_s": args.budget_s, **environment_record(args.device, args.preset)}
     if cuda:
         record["cuda"] = {"torch_cuda": torch.version.cuda, "capability": list(torch.cuda.get_device_capability())}
-    (out / "gpu_check.json").write_text(json.dumps(record, indent=1))
+    deadline = time.perf_counter() + args.budget_s
+    for name, command, cap in steps:
+        if ("learn" if name.startswith("learn") else name) in args.skip:
+            continue
+        left = deadline - time.perf_counter()
+        if left < 20:
+            record["steps"].append({"name": name, "status": "not run: the budget was spent", "seconds": 0.0})
+        else:
+            record["steps"].append(_step(name, command, min(cap * args.budget_s, left), env))
+        (out / "gpu_check.json").write_text(json.dumps(record, indent=1))
+    results = record["steps"]
     print(f"\n{'step':<22} {'status':<28} seconds")
     for result in results:
         print(f"{result['name']:<22} {result['status']:<28} {result['seconds']:7.0f}")

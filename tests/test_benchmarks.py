@@ -357,3 +357,11 @@ def test_gpu_check_runs_its_steps_on_the_cpu_and_records_them(gpu_check, tmp_pat
     assert record["device"] == "cpu" and "torch" in record["versions"]
     assert (tmp_path / "site" / "gpu_check_marker.py").exists()
     assert "learn-bf16             passed" in capsys.readouterr().out
+
+
+def test_gpu_check_records_the_steps_its_budget_left_out(gpu_check, tmp_path):
+    out = tmp_path / "out"
+    assert gpu_check.main(["--out", str(out), "--device", "cpu", "--budget-s", "0", "--skip", "tests"]) == 1
+    steps = json.loads((out / "gpu_check.json").read_text())["steps"]
+    assert [step["name"] for step in steps] == ["throughput", "learn-none", "learn-bf16", "compile"]
+    assert all(step["status"] == "not run: the budget was spent" for step in steps)
