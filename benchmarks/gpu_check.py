@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import pathlib
+import signal
 import subprocess
 import sys
 import time
@@ -79,17 +80,17 @@ def _step(name: str, command: list[str], timeout: float, env: dict[str, str]) ->
     shown = ["<LEARN_CHECK>" if part == LEARN_CHECK else part for part in command]
     print(f"== {name}: {' '.join(shown)}", flush=True)
     start = time.perf_counter()
-    try:
-        done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
-        status, output = (
-            ("passed" if done.returncode == 0 else f"failed (exit {done.returncode})"),
-            done.stdout + done.stderr,
-        )
-    except subprocess.TimeoutExpired as expired:
-        status = f"timed out after {timeout:.0f} s"
-        output = "".join(
-            part.decode() if isinstance(part, bytes) else part or "" for part in (expired.stdout, expired.stderr)
-        )
+    # A session of its own, so that an overrun kills the step's helpers too (compile workers hold GPUs).
+    with subprocess.Popen(
+        command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    ) as process:
+        try:
+            output, _ = process.communicate(timeout=timeout)
+            status = "passed" if process.returncode == 0 else f"failed (exit {process.returncode})"
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            output, _ = process.communicate()
+            status = f"timed out after {timeout:.0f} s"
     seconds = time.perf_counter() - start
     print(output[-3000:], flush=True)
     print(f"== {name}: {status} in {seconds:.0f} s", flush=True)

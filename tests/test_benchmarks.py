@@ -365,3 +365,16 @@ def test_gpu_check_records_the_steps_its_budget_left_out(gpu_check, tmp_path):
     steps = json.loads((out / "gpu_check.json").read_text())["steps"]
     assert [step["name"] for step in steps] == ["throughput", "learn-none", "learn-bf16", "compile"]
     assert all(step["status"] == "not run: the budget was spent" for step in steps)
+
+
+def test_gpu_check_step_past_its_time_is_killed_with_its_helpers(gpu_check, tmp_path):
+    marker = tmp_path / "helper_alive"
+    helper = f"import time; time.sleep(2); open({str(marker)!r}, 'w').close()"
+    code = (
+        f"import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', {helper!r}]); print('up', flush=True)"
+    )
+    code += "; time.sleep(30)"
+    result = gpu_check._step("slow", [sys.executable, "-c", code], 1.0, dict(os.environ))
+    assert result["status"] == "timed out after 1 s" and "up" in result["output_tail"] and result["seconds"] < 10
+    time.sleep(3)
+    assert not marker.exists()  # the helper went with the step
