@@ -38,26 +38,19 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 NO_CUDA = "--device {device}: this machine has no CUDA device torch can use (torch.cuda.is_available() is False)"
 
 LEARN_CHECK = """
-import sys, time, numpy as np, torch
+import sys, time, torch
 from sb3_mwm import MWM, DreamerV2
+from tests.helpers import deterministic_actions
 from tests.pointmass import PixelPointMass
 device, amp, compile_mode, steps = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 options = dict(compile=True, compile_mode=compile_mode) if compile_mode != "none" else {}
 storage = "device" if device.startswith("cuda") else "memory"
-
-def act(model):
-    env, state, actions = PixelPointMass(), None, []
-    obs, _ = env.reset(seed=3)
-    for t in range(5):
-        action, state = model.predict(obs, state=state, episode_start=np.array([t == 0]), deterministic=True)
-        actions.append(action.tolist())
-        obs, *_ = env.step(action)
-    return actions
 
 for algorithm in (MWM, DreamerV2):
     model = algorithm(PixelPointMass(), preset="tiny", seed=0, device=device, amp=amp, replay_storage=storage,
@@ -69,7 +62,7 @@ for algorithm in (MWM, DreamerV2):
     assert model.n_model_updates > 0
     model.save("/tmp/gpu_check_model.zip")
     loaded = algorithm.load("/tmp/gpu_check_model.zip", device=device)
-    assert act(loaded) == act(model), "save -> load changed the actions"
+    assert deterministic_actions(loaded) == deterministic_actions(model), "save -> load changed the actions"
     print(f"{algorithm.__name__} amp={amp} compile={compile_mode}: learn({steps}) {seconds:.1f} s on {model.device}"
           f" ({model.n_model_updates} updates), save -> load -> identical actions")
 """
@@ -103,8 +96,6 @@ def _environment(wheels: pathlib.Path, target: pathlib.Path) -> dict[str, str]:
     paths = [str(ROOT)]
     found = sorted(wheels.glob("*.whl")) if wheels.is_dir() else []
     if found:
-        import zipfile
-
         target.mkdir(parents=True, exist_ok=True)
         for wheel in found:  # pure-Python wheels: unpacking is installing
             with zipfile.ZipFile(wheel) as archive:
@@ -129,13 +120,13 @@ def main(argv=None) -> int:
 
     import torch
 
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
+    cuda = args.device.startswith("cuda")
+    if cuda and not torch.cuda.is_available():
         parser.error(NO_CUDA.format(device=args.device))
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = _environment(pathlib.Path(args.wheels), pathlib.Path(args.site))
     env["SB3_MWM_TEST_DEVICE"] = args.device
-    cuda = args.device.startswith("cuda")
     python = sys.executable
     throughput = [python, "benchmarks/throughput.py", "--algos", "mwm", "dreamerv2", "--preset", args.preset]
     throughput += ["--iterations", str(args.iterations), "--device", args.device]

@@ -30,3 +30,17 @@ def random_batch(batch=3, length=5, action_dim=4, seed=0, device="cpu"):
     }
     data["is_first"][:, 0] = 1
     return {key: value.to(device) for key, value in data.items()}
+
+
+def deterministic_actions(model, steps=5, seed=3):
+    """A model's deterministic actions along ``steps`` steps of the pixel point mass, its state carried."""
+    from tests.pointmass import PixelPointMass
+
+    env = PixelPointMass(episode_length=20)
+    obs, _ = env.reset(seed=seed)
+    state, actions = None, []
+    for t in range(steps):
+        action, state = model.predict(obs, state=state, episode_start=np.array([t == 0]), deterministic=True)
+        actions.append(action.tolist())
+        obs, *_ = env.step(action)
+    return actions

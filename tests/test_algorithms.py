@@ -18,6 +18,7 @@ from stable_baselines3.common.logger import configure
 import sb3_mwm  # noqa: F401
 from sb3_mwm import MWM, DreamerV2, DreamerV2Policy, MWMPolicy
 from sb3_mwm.common.optim import NonFiniteLossError
+from tests.helpers import deterministic_actions
 from tests.pointmass import PixelPointMass
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -169,32 +170,15 @@ def test_actions_rescaled_to_the_env_bounds():
 
 
 _LOAD_AND_ACT = """
-import json, sys, numpy as np, torch
+import json, sys, torch
 sys.path.insert(0, {root!r})
 import sb3_mwm
+from tests.helpers import deterministic_actions
 from tests.pointmass import PixelPointMass
 model = getattr(sb3_mwm, {algo!r}).load({path!r}, env=PixelPointMass(episode_length=20))
-env = PixelPointMass(episode_length=20)
-obs, _ = env.reset(seed=3)
-state, actions = None, []
 torch.manual_seed(0)
-for t in range(5):
-    action, state = model.predict(obs, state=state, episode_start=np.array([t == 0]), deterministic=True)
-    actions.append(action.tolist())
-    obs, *_ = env.step(action)
-print(json.dumps(actions))
+print(json.dumps(deterministic_actions(model)))
 """
-
-
-def _actions(model):
-    env = PixelPointMass(episode_length=20)
-    obs, _ = env.reset(seed=3)
-    state, actions = None, []
-    for t in range(5):
-        action, state = model.predict(obs, state=state, episode_start=np.array([t == 0]), deterministic=True)
-        actions.append(action.tolist())
-        obs, *_ = env.step(action)
-    return actions
 
 
 @algos
@@ -206,7 +190,7 @@ def test_save_load_in_a_new_process_gives_identical_actions_and_optimisers(algo,
     code = _LOAD_AND_ACT.format(root=ROOT, path=path, algo=algo.__name__)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
-    assert json.loads(result.stdout.strip().splitlines()[-1]) == _actions(model)
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == deterministic_actions(model)
     loaded = algo.load(path, env=PixelPointMass(episode_length=20))
     assert len(model.policy.optimizer_names()) == (4 if algo is MWM else 3)
     for name in model.policy.optimizer_names():
