@@ -182,7 +182,9 @@ PRESETS: dict[str, dict] = {
         "model_lr": 1e-3,
         "actor_lr": 3e-4,
         "critic_lr": 3e-4,
-        "target_update_every": 20,
+        # The paper copies every 100 updates; 50 learns the tests' pixel task on more seeds than 20 or 100
+        # for both agents (benchmarks/results/throughput.md, "The tiny preset's target-critic period").
+        "target_update_every": 50,
         "learning_starts": 500,
         "train_every": 2,
         "buffer_size": 50_000,
