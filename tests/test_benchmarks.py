@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 
 import pytest
 import torch
@@ -341,8 +342,6 @@ def test_gpu_check_runs_its_steps_on_the_cpu_and_records_them(gpu_check, tmp_pat
     # and throughput.py have tests of their own), each in its own process, with carried wheels unpacked.
     wheels = tmp_path / "wheels"
     wheels.mkdir()
-    import zipfile
-
     with zipfile.ZipFile(wheels / "marker-1.0-py3-none-any.whl", "w") as archive:
         archive.writestr("gpu_check_marker.py", "")
     out = tmp_path / "out"
