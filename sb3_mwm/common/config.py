@@ -182,8 +182,9 @@ PRESETS: dict[str, dict] = {
         "model_lr": 1e-3,
         "actor_lr": 3e-4,
         "critic_lr": 3e-4,
-        # The paper copies every 100 updates; 50 learns the tests' pixel task on more seeds than 20 or 100
-        # for both agents (benchmarks/results/throughput.md, "The tiny preset's target-critic period").
+        # The paper copies every 100 updates. On the tests' pixel task 50 learns on as many seeds as 20 or
+        # more for both agents, where 100 fails DreamerV2's seed 1, which the learning test runs
+        # (benchmarks/results/throughput.md, "The tiny preset's target-critic period").
         "target_update_every": 50,
         "learning_starts": 500,
         "train_every": 2,
