@@ -44,7 +44,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 NO_CUDA = "--device {device}: this machine has no CUDA device torch can use (torch.cuda.is_available() is False)"
 
 LEARN_CHECK = """
-import sys, time, torch
+import os, sys, tempfile, time, torch
 from sb3_mwm import MWM, DreamerV2
 from tests.helpers import deterministic_actions
 from tests.pointmass import PixelPointMass
@@ -60,8 +60,10 @@ for algorithm in (MWM, DreamerV2):
     seconds = time.perf_counter() - start
     assert model.device.type == torch.device(device).type, model.device
     assert model.n_model_updates > 0
-    model.save("/tmp/gpu_check_model.zip")
-    loaded = algorithm.load("/tmp/gpu_check_model.zip", device=device)
+    with tempfile.TemporaryDirectory() as folder:  # a folder of its own: concurrent checks never share a file
+        path = os.path.join(folder, "model.zip")
+        model.save(path)
+        loaded = algorithm.load(path, device=device)
     assert deterministic_actions(loaded) == deterministic_actions(model), "save -> load changed the actions"
     print(f"{algorithm.__name__} amp={amp} compile={compile_mode}: learn({steps}) {seconds:.1f} s on {model.device}"
           f" ({model.n_model_updates} updates), save -> load -> identical actions")
