@@ -3,18 +3,16 @@
     MUJOCO_GL=egl python benchmarks/env_speed.py [--steps 200] [--out benchmarks/results]
 
 Each measurement runs in its own process (Meta-World rendering is not safe with several envs in one
-process). Prints a table and writes env_speed.json / env_speed.csv with versions and device.
+process). Prints a table and writes env_speed.json with the command, versions, CPU model and git commit.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import importlib.metadata
 import json
 import multiprocessing as mp
 import pathlib
-import platform
+import sys
 import time
 
 ENVS = ["MetaWorldPush-v2", "DMCWalkerWalk-v0"]
@@ -58,17 +56,13 @@ def main() -> None:
                 rate = pool.apply(_worker, ((env_id, fast, args.steps),))
             rows.append({"env": env_id, "visuals": "fast" if fast else "default", "policy_steps_per_s": round(rate, 1)})
             print(f"{env_id:<20} {rows[-1]['visuals']:<8} {rate:7.1f} policy steps/s")
-    versions = {name: importlib.metadata.version(name) for name in ("sb3-mwm", "metaworld", "mujoco", "dm-control")}
-    meta = {"versions": versions, "machine": platform.processor() or platform.machine(), "steps": args.steps}
+    from sb3_mwm.benchmarking import environment_record
+
+    meta = {"command": " ".join(["python", *sys.argv]), "steps": args.steps, **environment_record("cpu", None)}
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "env_speed.json").write_text(json.dumps({"results": rows, **meta}, indent=2))
-    with open(out / "env_speed.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=[*rows[0], "versions"])
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({**row, "versions": json.dumps(versions)})
-    print(f"Wrote {out / 'env_speed.json'} and {out / 'env_speed.csv'}")
+    print(f"Wrote {out / 'env_speed.json'}")
 
 
 if __name__ == "__main__":

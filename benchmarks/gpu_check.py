@@ -25,7 +25,7 @@ or an overrun still leaves the other steps' results:
 Writes ``gpu_check.json`` (each step's status, seconds and output tail, and the environment;
 rewritten after every step) and the throughput JSONs into ``--out``, prints a summary, and exits
 non-zero if a step did not pass. ``--device cpu`` runs the same steps on the CPU (fp16 and the
-CUDA-graph run left out).
+CUDA-graph run left out, and bf16 too where the CPU has no native bf16).
 """
 
 from __future__ import annotations
@@ -132,7 +132,10 @@ def main(argv=None) -> int:
     python = sys.executable
     throughput = [python, "benchmarks/throughput.py", "--algos", "mwm", "dreamerv2", "--preset", args.preset]
     throughput += ["--iterations", str(args.iterations), "--device", args.device]
-    amps = ["none", "bf16", "fp16"] if cuda else ["none", "bf16"]
+    from sb3_mwm.common.precision import native_bf16
+
+    # bf16 only where the device runs it natively (an AVX2-only CPU emulates it ~40x slower).
+    amps = ["none", "bf16", "fp16"] if cuda else ["none", "bf16"] if native_bf16("cpu") else ["none"]
     # (name, command, cap as a share of the budget). The eager throughput, the result a GPU session is
     # for, runs first; the compiled one, whose compilation may take longest, last. Each step gets
     # the smaller of its cap and what is left, and the record is rewritten after every step, so a

@@ -2,7 +2,7 @@
 
     python benchmarks/throughput.py --algos mwm dreamerv2 --preset metaworld --iterations 3 --device cpu \\
         [--amp none bf16 fp16] [--compile [--compile-mode reduce-overhead]] [--no-tune-malloc] [--products] \\
-        --json benchmarks/results/throughput_cpu_fp32_bf16.json
+        --json benchmarks/results/throughput_cpu.json
 
 Builds both agents on the same device through the real training path (the algorithm's
 ``_train_iteration``: replay sampling, one transfer per batch, the AE / world-model / actor-critic
@@ -22,6 +22,7 @@ import math
 import pathlib
 import resource
 import statistics
+import sys
 import time
 from collections import defaultdict
 
@@ -215,7 +216,7 @@ def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], 
             per_iteration[key].append(1000 * (time.perf_counter() - start))
             faults[key] += _minor_faults() - before
         for amp in amps:
-            ceilings[amp].append(matmul_gflops(device, AMP_DTYPES[amp] or torch.float32))
+            ceilings[amp].append(matmul_gflops(device, AMP_DTYPES[amp] or torch.float32, size=args.ceiling_size))
     results = {}
     for key, model in runs.items():
         with FlopCounterMode(display=False) as counter:
@@ -444,6 +445,12 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=4, help="synthetic episodes in the replay")
     parser.add_argument("--episode-length", type=int, default=250)
     parser.add_argument("--json", default=None)
+    parser.add_argument(
+        "--ceiling-size",
+        type=int,
+        default=2048,
+        help="side of the square matmul that measures the ceiling (tests: small)",
+    )
     args = parser.parse_args(argv)
     if args.products and torch.device(args.device).type != "cpu":
         parser.error(PRODUCTS_ON_CPU_ONLY)  # before minutes of building models
@@ -469,6 +476,7 @@ def main(argv=None) -> None:
             }
             for amp, speedups in report["speedup_over_fp32"].items():
                 print(f"{amp} over fp32: " + ", ".join(f"{algo} {x:.2f}x" for algo, x in speedups.items()))
+    report["command"] = " ".join(["python", "benchmarks/throughput.py", *(sys.argv[1:] if argv is None else argv)])
     if args.json:
         pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.json).write_text(json.dumps(report, indent=1))

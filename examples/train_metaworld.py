@@ -1,9 +1,9 @@
-"""Train MWM on a Meta-World task from pixels, evaluate it, and save it.
+"""Train MWM on a Meta-World task from pixels, evaluate it next to a random policy, and save it.
 
-On a CPU the defaults (tiny preset, 3 000 policy steps, fast rendering) finish in a few minutes. The
-paper's run on a GPU:
+The defaults (the CPU-sized ``small`` preset on window-close for 10 000 policy steps = 20K env steps,
+fast rendering) are the README's Quickstart: see there for its measured time. The paper's run on a GPU:
 
-    python examples/train_metaworld.py --preset metaworld --steps 1000000 --no-fast-render
+    python examples/train_metaworld.py --task push --preset metaworld --steps 1000000 --no-fast-render
 
 (one timestep is one policy step = 2 env steps, so 1M steps is push's 2M-frame budget).
 """
@@ -15,25 +15,27 @@ import dataclasses
 import time
 
 import gymnasium as gym
-from stable_baselines3.common.evaluation import evaluate_policy
+import torch
 
 import sb3_mwm  # noqa: F401  (registers the MetaWorld*-v2 ids)
 from sb3_mwm import MWM
+from sb3_mwm.common.precision import device_name
+from sb3_mwm.common.visuals import rollout
 from sb3_mwm.envs import metaworld_env_id
 
 
 @dataclasses.dataclass
 class Args:
-    task: str = "push"
-    """Meta-World task name (e.g. push, reach, drawer-close)."""
-    steps: int = 3000
-    """Policy steps to train for (each is 2 env steps)."""
-    preset: str = "tiny"
-    """Model preset: tiny (CPU demo) or metaworld (the paper's)."""
+    task: str = "window-close"
+    """Meta-World task name (e.g. window-close, push, reach, drawer-close)."""
+    steps: int = 10_000
+    """Policy steps to train for (each is 2 env steps; the first 5 000 are random exploration)."""
+    preset: str = "small"
+    """Model preset: small (CPU-sized), metaworld (the paper's) or tiny (tests)."""
     fast_render: bool = True
     """Render without shadows and multisampling (5-8x faster on a CPU; not the paper's look)."""
-    eval_episodes: int = 3
-    """Evaluation episodes after training (deterministic actor)."""
+    eval_episodes: int = 10
+    """Evaluation episodes after training (deterministic actor), and as many for a random policy."""
     seed: int = 0
     device: str = "auto"
     tensorboard: str | None = None
@@ -54,6 +56,21 @@ def parse_args() -> Args:
     return Args(**vars(parser.parse_args()))
 
 
+def random_success_rate(env: gym.Env, episodes: int, seed: int) -> float:
+    """Success rate of uniform random actions over the evaluation's episodes (the same reset seeds)."""
+    successes = 0
+    env.action_space.seed(seed)
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        done, success = False, False
+        while not done:
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            success = success or bool(info.get("success", False))
+            done = terminated or truncated
+        successes += success
+    return successes / max(episodes, 1)
+
+
 def main() -> None:
     args = parse_args()
     env_id = metaworld_env_id(args.task)
@@ -61,29 +78,29 @@ def main() -> None:
     model = MWM(
         env, preset=args.preset, seed=args.seed, device=args.device, tensorboard_log=args.tensorboard, verbose=0
     )
-    print(f"MWM ({args.preset} preset) on {env_id} for {args.steps} policy steps on {model.device}")
+    print(
+        f"MWM ({args.preset} preset) on {env_id} for {args.steps} policy steps on {device_name(model.device)} "
+        f"({model.device}, {'bf16' if model.policy.amp == 'bf16' else 'fp32'}, {torch.get_num_threads()} threads)"
+    )
 
     start = time.time()
     model.learn(args.steps, progress_bar=True)
     print(f"Trained in {time.time() - start:.0f} s")
 
-    eval_env = gym.make(env_id, fast_render=args.fast_render)
-    successes = []
-    mean_return, _ = evaluate_policy(
-        model,
-        eval_env,
-        n_eval_episodes=args.eval_episodes,
-        deterministic=True,
-        warn=False,
-        callback=lambda local, _: local["done"] and successes.append(local["info"].get("is_success", False)),
+    # Evaluate on the training env itself: several Meta-World renderers in one process corrupt frames upstream.
+    eval_env = model.env.envs[0].unwrapped
+    results = rollout(model, eval_env, episodes=args.eval_episodes, deterministic=True, seed=10_000)
+    success_rate = sum(r["success"] for r in results) / len(results)
+    mean_return = sum(r["return"] for r in results) / len(results)
+    random_rate = random_success_rate(eval_env, args.eval_episodes, seed=10_000)
+    print(
+        f"Evaluation over {args.eval_episodes} episodes: return {mean_return:.1f}, success rate {success_rate:.2f} "
+        f"(a random policy on the same episodes: {random_rate:.2f})"
     )
-    success_rate = sum(successes) / max(len(successes), 1)
-    print(f"Evaluation over {args.eval_episodes} episodes: return {mean_return:.1f}, success rate {success_rate:.2f}")
 
     model.save(args.save)
     print(f"Saved to {args.save}.zip; reload with MWM.load({args.save!r}, env=gym.make({env_id!r}))")
     env.close()
-    eval_env.close()
 
 
 if __name__ == "__main__":

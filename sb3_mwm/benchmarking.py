@@ -82,8 +82,9 @@ def _budget_label(budget: int) -> str:
 
 
 # --- provenance ---
-def environment_record(device: str, preset: str) -> dict:
-    """Library versions, device, git commit and preset, stored with every result."""
+def environment_record(device: str, preset: str | None, amp: str | None = None) -> dict:
+    """Library versions, device (the CPU's model or GPU's name, its bf16 support), precision, git commit
+    and preset, stored with every result."""
     versions = {}
     for name in ("sb3-mwm", "torch", "stable-baselines3", "gymnasium", "metaworld", "mujoco", "dm-control"):
         try:
@@ -96,10 +97,19 @@ def environment_record(device: str, preset: str) -> dict:
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         commit = ""
-    import torch
+    from sb3_mwm.common.precision import cpu_model, device_name, native_bf16
 
-    name = torch.cuda.get_device_name(0) if device.startswith("cuda") and torch.cuda.is_available() else "cpu"
-    return {"versions": versions, "device": device, "device_name": name, "git_commit": commit or None, "preset": preset}
+    device_type = device.split(":")[0]
+    return {
+        "versions": versions,
+        "device": device,
+        "device_name": device_name(device),
+        "cpu_model": cpu_model(),
+        "native_bf16": native_bf16(device_type),
+        "amp": amp,
+        "git_commit": commit or None,
+        "preset": preset,
+    }
 
 
 # --- one resumable run ---
@@ -270,7 +280,9 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         model = algorithm.load(checkpoint, env=env, device=spec.device)
         model.load_replay_buffer(replay)
     else:
-        model = algorithm(env, preset=spec.preset, seed=spec.seed, device=spec.device, **spec.overrides)
+        # A replay sized to the run's budget, not the default 2M steps (a 50K-env-step run needs 25K).
+        overrides = {"buffer_size": spec.eval_points()[-1] + 1000, **spec.overrides}
+        model = algorithm(env, preset=spec.preset, seed=spec.seed, device=spec.device, **overrides)
         result = {
             "task": spec.task,
             "seed": spec.seed,
@@ -280,8 +292,13 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             "returns": [],
             "finished": False,
             "budget": spec.budget,
-            **environment_record(str(model.device), model.config.preset),
+            **environment_record(str(model.device), model.config.preset, model.policy.amp),
         }
+    # Training metrics as CSV, one file per resumed segment (SB3's CSV writer truncates an existing file).
+    from stable_baselines3.common.logger import configure
+
+    segment = len(list((folder / "logs").glob("segment*"))) if (folder / "logs").exists() else 0
+    model.set_logger(configure(str(folder / "logs" / f"segment{segment}"), ["csv"]))
     # Evaluate on the training env itself (one env per process: several Meta-World renderers in one
     # process corrupt frames upstream); the next learn() resets it and starts a new replay episode.
     eval_env = model.env.envs[0].unwrapped

@@ -152,6 +152,18 @@ def test_predict_carries_the_rssm_state_and_evaluate_policy_works(algo):
     assert np.isfinite(mean_return)
 
 
+def test_predict_refuses_frames_that_are_not_uint8():
+    model = fast_model(MWM)  # untrained: predict needs no learning
+    obs, _ = PixelPointMass(episode_length=20).reset(seed=0)
+    for wrong in (obs.astype(np.float32) / 255, obs.astype(np.float64), obs.astype(np.int64)):
+        with pytest.raises(ValueError, match=r"expected uint8 frames .*64x64x3"):
+            model.predict(wrong)
+        with pytest.raises(ValueError, match="expected uint8"):
+            model.predict(np.stack([wrong, wrong]))
+    action, _ = model.predict(obs)  # the env's own frames still work
+    assert action.shape == (2,)
+
+
 def test_actions_rescaled_to_the_env_bounds():
     class Wide(PixelPointMass):
         def __init__(self):

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from sb3_mwm.benchmarking import RunSpec, budget_groups, headline, load_reference, per_task_scores, run_one
+from sb3_mwm.common.precision import native_bf16
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "metaworld50.py"
@@ -174,6 +175,7 @@ def test_throughput_benchmark_writes_its_table_and_json(throughput, tmp_path, ca
     out = tmp_path / "throughput.json"
     throughput.main(
         ["--preset", "tiny", "--iterations", "1", "--episodes", "2", "--episode-length", "40", "--json", str(out)]
+        + ["--ceiling-size", "256"]
     )
     report = json.loads(out.read_text())
     for algo in ("mwm", "dreamerv2"):
@@ -198,7 +200,7 @@ def test_throughput_benchmark_compares_precisions_in_one_process(throughput, tmp
     out = tmp_path / "throughput.json"
     throughput.main(
         ["--preset", "tiny", "--algos", "mwm", "--amp", "none", "bf16", "--iterations", "2", "--episodes", "2"]
-        + ["--episode-length", "40", "--json", str(out)]
+        + ["--episode-length", "40", "--json", str(out), "--ceiling-size", "256"]
     )
     report = json.loads(out.read_text())
     assert set(report["runs"]) == {"none", "bf16"} and report["runs"]["bf16"]["amp"] == "bf16"
@@ -346,23 +348,26 @@ def test_gpu_check_runs_its_steps_on_the_cpu_and_records_them(gpu_check, tmp_pat
         archive.writestr("gpu_check_marker.py", "")
     out = tmp_path / "out"
     args = ["--out", str(out), "--device", "cpu", "--learn-steps", "40", "--wheels", str(wheels), "--site"]
-    args.append(str(tmp_path / "site"))
+    # A budget no CPU overruns (each learn step gets 8 % of it): this checks the steps, not their speed.
+    args += [str(tmp_path / "site"), "--budget-s", "7200"]
     assert gpu_check.main([*args, "--skip", "tests", "throughput", "compile"]) == 0
     record = json.loads((out / "gpu_check.json").read_text())
-    assert [step["name"] for step in record["steps"]] == ["learn-none", "learn-bf16"]
+    learn = ["learn-none", "learn-bf16"] if native_bf16("cpu") else ["learn-none"]
+    assert [step["name"] for step in record["steps"]] == learn
     for step in record["steps"]:
         assert step["status"] == "passed", step["output_tail"]
         assert "save -> load -> identical actions" in step["output_tail"] and "<LEARN_CHECK>" in step["command"]
     assert record["device"] == "cpu" and "torch" in record["versions"]
     assert (tmp_path / "site" / "gpu_check_marker.py").exists()
-    assert "learn-bf16             passed" in capsys.readouterr().out
+    assert f"{learn[-1]:<22} passed" in capsys.readouterr().out
 
 
 def test_gpu_check_records_the_steps_its_budget_left_out(gpu_check, tmp_path):
     out = tmp_path / "out"
     assert gpu_check.main(["--out", str(out), "--device", "cpu", "--budget-s", "0", "--skip", "tests"]) == 1
     steps = json.loads((out / "gpu_check.json").read_text())["steps"]
-    assert [step["name"] for step in steps] == ["throughput", "learn-none", "learn-bf16", "compile"]
+    learn = ["learn-none", "learn-bf16"] if native_bf16("cpu") else ["learn-none"]
+    assert [step["name"] for step in steps] == ["throughput", *learn, "compile"]
     assert all(step["status"] == "not run: the budget was spent" for step in steps)
 
 

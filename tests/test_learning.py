@@ -1,6 +1,7 @@
 """The tiny preset of MWM and of DreamerV2 learns the pixel point-mass task, for two seeds each, within CI time.
 
-MWM also learns it with bf16 autocast (one seed): mixed precision must not cost the learning.
+MWM also learns it with bf16 autocast (one seed) where the CPU runs bf16 natively: mixed precision
+must not cost the learning.
 """
 
 import multiprocessing as mp
@@ -8,6 +9,8 @@ import os
 import sys
 
 import numpy as np
+
+from sb3_mwm.common.precision import native_bf16
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 3000  # policy steps: 500 random, then 1 250 training iterations (train_freq 2)
@@ -39,7 +42,9 @@ def _train_and_evaluate(job: tuple[str, int, str]) -> tuple[float, float]:
 
 
 def test_tiny_presets_learn_the_pixel_point_mass_for_two_seeds():
-    jobs = [("MWM", 0, "bf16")] + [(algo, seed, "none") for algo in ("MWM", "DreamerV2") for seed in (0, 1)]
+    jobs = [(algo, seed, "none") for algo in ("MWM", "DreamerV2") for seed in (0, 1)]
+    if native_bf16("cpu"):  # where bf16 is emulated (AVX2 only) one tiny run takes over 35 minutes
+        jobs.insert(0, ("MWM", 0, "bf16"))
     with mp.get_context("spawn").Pool(2) as pool:
         results = pool.map(_train_and_evaluate, jobs, chunksize=1)
     failures = []

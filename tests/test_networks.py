@@ -29,11 +29,26 @@ def test_presets_differ_exactly_as_the_paper_says():
     dmc, rlbench = get_config("dmc"), get_config("rlbench")
     assert dmc.batch_size == 16 and dmc.reward_norm_momentum is None and not dmc.prioritize_ends
     assert (rlbench.kl_scale, rlbench.free_bits, rlbench.discount_head) == (0.1, 0.1, True)
-    assert set(PRESETS) == {"metaworld", "dmc", "rlbench", "tiny"}
+    assert set(PRESETS) == {"metaworld", "dmc", "rlbench", "small", "tiny"}
     with pytest.raises(TypeError, match="Unknown MWM option"):
         get_config("tiny", batch_sise=3)
     with pytest.raises(ValueError, match="Unknown preset"):
         get_config("huge")
+
+
+def test_small_preset_keeps_the_papers_structure_and_schedule():
+    small, paper = get_config("small"), get_config("metaworld")
+    sizes = {"stem_channels", "ae_width", "ae_depth", "ae_decoder_width", "ae_decoder_depth", "ae_batch_size"}
+    sizes |= {"ae_init_updates", "ae_warmup", "wm_width", "wm_depth", "wm_decoder_depth", "deter", "hidden"}
+    sizes |= {"stoch", "classes", "units", "mlp_layers", "batch_size", "batch_length", "buffer_size", "cnn_depth"}
+    changed = {f for f in sizes | {"amp", "preset"} if getattr(small, f) != getattr(paper, f)}
+    assert changed == sizes | {"amp", "preset"}  # every size differs on purpose; nothing else does
+    for name in MWMConfig.__dataclass_fields__:
+        if name not in changed:
+            assert getattr(small, name) == getattr(paper, name), name  # masking, horizon, lrs, schedule
+    assert small.amp == "auto" and small.mask_ratio == 0.75 and small.horizon == 15 and small.train_every == 5
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=small)
+    assert 2e6 < count_parameters(policy) < 5e6
 
 
 def test_paper_size_parameter_count():

@@ -275,3 +275,52 @@ def test_bf16_keeps_bf16_states_and_forms_distributions_in_fp32(policy_class, ov
     assert {value.dtype for value in post.values()} == {torch.float32}
     actions, _ = policy.predict(batch["observation"][:, 0].numpy())
     assert actions.dtype == np.float32 and np.isfinite(actions).all()
+
+
+@pytest.fixture
+def fresh_bf16_check(monkeypatch):
+    """native_bf16 re-evaluated under the test's patches (it is cached per process)."""
+    from sb3_mwm.common import precision
+
+    precision.native_bf16.cache_clear()
+    yield precision
+    precision.native_bf16.cache_clear()
+
+
+@pytest.mark.parametrize(
+    "flags, ratio, native",
+    [
+        (["amx_bf16", "avx512_bf16"], 0.2, True),  # AMX: bf16 several times faster
+        (["avx512_bf16"], 0.6, True),
+        (["avx512_bf16"], 40.0, False),  # flags claim it, the matmul says emulated
+        ([], 0.2, False),  # AVX2 only: no timing needed
+        (None, 40.0, False),  # flags unknown (not Linux): the timing decides
+        (None, 0.5, True),
+    ],
+)
+def test_auto_precision_follows_native_bf16_and_cannot_be_fooled(fresh_bf16_check, monkeypatch, flags, ratio, native):
+    precision = fresh_bf16_check
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: flags)
+    monkeypatch.setattr(precision, "bf16_to_fp32_time_ratio", lambda: ratio)
+    assert precision.native_bf16("cpu") is native
+    assert precision.resolve_amp("auto", "cpu") == ("bf16" if native else "none")
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(amp="auto"))
+    assert policy.amp == ("bf16" if native else "none")
+    assert policy.config.amp == "auto"  # a saved model resolves again on the machine that loads it
+    assert precision.resolve_amp("none", "cpu") == "none"
+
+
+def test_explicit_bf16_on_an_emulating_cpu_warns_with_the_slowdown(fresh_bf16_check, monkeypatch):
+    precision = fresh_bf16_check
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: [])
+    with pytest.warns(UserWarning, match=r"without native bf16.*~40x slower"):
+        assert precision.resolve_amp("bf16", "cpu") == "bf16"
+    with pytest.raises(ValueError, match="amp must be one of"):
+        precision.resolve_amp("bfloat16", "cpu")
+
+
+def test_bf16_timing_probe_is_small_and_positive():
+    from sb3_mwm.common.precision import bf16_to_fp32_time_ratio, cpu_model
+
+    assert bf16_to_fp32_time_ratio(size=32, repeats=1) > 0
+    assert isinstance(cpu_model(), str) and cpu_model()

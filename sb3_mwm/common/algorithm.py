@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_mwm.common.buffers import SequenceReplayBuffer
 from sb3_mwm.common.config import MWMConfig, get_config
+from sb3_mwm.common.precision import device_name
 from sb3_mwm.common.utils import tune_cpu_malloc
 from sb3_mwm.envs import suite_of
 
@@ -188,6 +189,8 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
             image_key=self.image_key,
             **self.policy_kwargs,
         ).to(self.device)
+        if self.config.amp == "auto" and self.verbose >= 1:
+            print(f"amp='auto' on {device_name(self.device)}: {self.policy.amp}")
         self._convert_train_freq()
         self.replay_buffer = None  # allocated on first use (learn / load_replay_buffer), not for evaluation
 

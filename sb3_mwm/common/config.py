@@ -111,8 +111,8 @@ class MWMConfig:
 
     # --- Precision ---
     amp: str = "none"
-    """Autocast dtype for the updates: ``"none"`` (fp32), ``"bf16"``, or ``"fp16"`` (CUDA only, with a
-    gradient scaler per optimiser)."""
+    """Autocast dtype for the updates: ``"none"`` (fp32), ``"bf16"``, ``"fp16"`` (CUDA only, with a
+    gradient scaler per optimiser) or ``"auto"`` (bf16 where the device runs it natively, else fp32)."""
     compile: bool = False
     """``torch.compile`` the networks in place (falls back to eager where compilation fails)."""
     compile_mode: str = "default"
@@ -153,6 +153,34 @@ PRESETS: dict[str, dict] = {
     "metaworld": {},
     "dmc": {"batch_size": 16, "reward_norm_momentum": None, "prioritize_ends": False},
     "rlbench": {"kl_scale": 0.1, "free_bits": 0.1, "discount_head": True},
+    # Sized for a CPU: one 50K-env-step Meta-World run in ~90 minutes on one core with native bf16
+    # (README, "Presets"). The paper's structure and schedule are unchanged; only widths, depths,
+    # batches and the AE's initialisation are smaller.
+    "small": {
+        "stem_channels": (16, 32, 64),
+        "ae_width": 128,
+        "ae_depth": 2,
+        "ae_decoder_width": 128,
+        "ae_decoder_depth": 2,
+        "ae_batch_size": 128,
+        "ae_init_updates": 1000,
+        "ae_warmup": 500,
+        "wm_width": 64,
+        "wm_depth": 1,
+        "wm_decoder_depth": 1,
+        "deter": 256,
+        "hidden": 256,
+        "stoch": 16,
+        "classes": 16,
+        "units": 256,
+        "mlp_layers": 2,
+        "batch_size": 16,
+        "batch_length": 32,
+        # 250K policy steps: the paper's smallest Meta-World budget (500K env steps), 3 GiB of frames.
+        "buffer_size": 250_000,
+        "cnn_depth": 16,
+        "amp": "auto",
+    },
     # Small widths and depths for tests and CPU demos; the paper's structure is unchanged.
     "tiny": {
         "stem_channels": (8, 16, 32),
@@ -195,7 +223,7 @@ PRESETS: dict[str, dict] = {
 
 
 def get_config(preset: str = "metaworld", **overrides) -> MWMConfig:
-    """The config of a suite preset (``metaworld``, ``dmc``, ``rlbench``, ``tiny``) with overrides."""
+    """The config of a preset (``metaworld``, ``dmc``, ``rlbench``, ``small``, ``tiny``) with overrides."""
     if preset not in PRESETS:
         raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
     return MWMConfig(preset=preset).replace(**PRESETS[preset]).replace(**overrides)

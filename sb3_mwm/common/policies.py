@@ -12,10 +12,12 @@ from stable_baselines3.common.policies import BasePolicy
 from sb3_mwm.common.behavior import ActorCritic
 from sb3_mwm.common.config import MWMConfig
 from sb3_mwm.common.optim import ModuleOptimizer, raise_if_not_finite
+from sb3_mwm.common.precision import AMP_CHOICES, resolve_amp
 from sb3_mwm.common.rssm import State, flatten_state
 from sb3_mwm.common.world_model import WorldModel
 
-# Autocast dtypes of ``config.amp`` (fp16 also scales each loss with a GradScaler).
+# Autocast dtypes of a resolved ``config.amp`` (fp16 also scales each loss with a GradScaler; "auto"
+# resolves to "bf16" or "none" per device, see :func:`~sb3_mwm.common.precision.resolve_amp`).
 AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 # ``torch.compile`` modes of ``config.compile_mode``.
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
@@ -48,8 +50,9 @@ class DreamerPolicy(BasePolicy):
         super().__init__(observation_space, action_space, squash_output=True)
         self.config = config if config is not None else MWMConfig()
         self.image_key = image_key
-        if self.config.amp not in AMP_DTYPES:
-            raise ValueError(f"amp must be one of {sorted(AMP_DTYPES)}, got {self.config.amp!r}")
+        if self.config.amp not in AMP_CHOICES:
+            raise ValueError(f"amp must be one of {AMP_CHOICES}, got {self.config.amp!r}")
+        self._amp: tuple[torch.device, str] | None = None  # (device, resolved amp), set on first use
         if self.config.compile_mode not in COMPILE_MODES:
             raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {self.config.compile_mode!r}")
         self.action_dim = int(np.prod(action_space.shape))
@@ -118,9 +121,16 @@ class DreamerPolicy(BasePolicy):
         return data
 
     # --- helpers ---
+    @property
+    def amp(self) -> str:
+        """``config.amp`` as this device runs it: ``"auto"`` resolved to ``"bf16"`` or ``"none"``."""
+        if self._amp is None or self._amp[0] != self.device:
+            self._amp = (self.device, resolve_amp(self.config.amp, self.device))
+        return self._amp[1]
+
     def autocast(self):
-        """Autocast to ``config.amp``'s dtype (bf16 / fp16), or nothing for fp32."""
-        dtype = AMP_DTYPES[self.config.amp]
+        """Autocast to the resolved :attr:`amp`'s dtype (bf16 / fp16), or nothing for fp32."""
+        dtype = AMP_DTYPES[self.amp]
         if dtype is None:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=dtype)
@@ -218,6 +228,13 @@ class DreamerPolicy(BasePolicy):
 
     def frames_from_obs(self, observation) -> tuple[torch.Tensor, bool]:
         """SB3 observations (HWC or CHW, one or batched, Dict or Box) -> ((n, C, H, W) uint8, vectorized)."""
+        image = observation[self.image_key] if isinstance(observation, dict) and self.image_key else observation
+        dtype = getattr(image, "dtype", None)
+        if dtype is not None and dtype not in (np.uint8, torch.uint8):
+            raise ValueError(
+                f"expected uint8 frames in [0, 255] of shape 64x64x3 (or 3x64x64), got dtype {dtype}: "
+                "pass the env's frames as they are; float frames in [0, 1] need (frames * 255).astype(np.uint8)"
+            )
         tensor, vectorized = self.obs_to_tensor(observation)
         if isinstance(tensor, dict):
             tensor = tensor[self.image_key]

@@ -1,0 +1,114 @@
+"""Which precision a device runs fast: ``amp="auto"`` resolves here, and the CPU is named in results.
+
+A CPU without bf16 instructions (AVX2 only) still runs bf16 matmuls, emulated ~40x slower than fp32
+(measured on a 2-core AMD EPYC: 0.7 against 34 GFLOP/s per core), so the CPU's flags alone are not
+trusted: a short timed matmul of both dtypes decides.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import pathlib
+import platform
+import time
+import warnings
+
+import torch
+
+logger = logging.getLogger(__name__)
+
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+# Measured on an AVX2-only AMD EPYC (benchmarks/results/throughput.md): bf16 matmuls ~40x slower than fp32.
+EMULATED_BF16_SLOWDOWN = 40
+# bf16 counts as native when its matmul is at most this much slower than fp32's (AMX: ~6x faster,
+# AVX512-BF16: ~2x faster, emulated: ~40x slower).
+NATIVE_BF16_MAX_RATIO = 1.5
+AMP_CHOICES = ("none", "bf16", "fp16", "auto")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (e.g. ``"Intel(R) Xeon(R) Processor"``), or the platform's word for it."""
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def cpu_bf16_flags() -> list[str] | None:
+    """The CPU's bf16 instruction flags (``amx_bf16``, ``avx512_bf16``), or ``None`` where unknown (not Linux)."""
+    try:
+        text = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    flags: set[str] = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[1].split())
+    return [flag for flag in BF16_CPU_FLAGS if flag in flags]
+
+
+def _matmul_seconds(dtype: torch.dtype, size: int, repeats: int) -> float:
+    a = torch.randn(size, size).to(dtype)
+    b = torch.randn(size, size).to(dtype)
+    torch.mm(a, b)  # warm-up (kernel selection, oneDNN's first-call set-up)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def bf16_to_fp32_time_ratio(size: int = 256, repeats: int = 3) -> float:
+    """Time of a ``size``² bf16 matmul over an fp32 one on this CPU (best of ``repeats``; ~50 ms where emulated)."""
+    return _matmul_seconds(torch.bfloat16, size, repeats) / _matmul_seconds(torch.float32, size, repeats)
+
+
+@functools.cache
+def native_bf16(device_type: str = "cpu") -> bool:
+    """Whether ``device_type`` (``"cpu"`` or ``"cuda"``) runs bf16 natively, not emulated.
+
+    CUDA: the GPU's own bf16 support. CPU: the flags say bf16 (where the OS shows them) *and* a
+    timed matmul in bf16 is not much slower than in fp32.
+    """
+    if device_type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
+    if device_type != "cpu":
+        return False
+    flags = cpu_bf16_flags()
+    if flags is not None and not flags:
+        return False
+    return bf16_to_fp32_time_ratio() <= NATIVE_BF16_MAX_RATIO
+
+
+def device_name(device: torch.device | str) -> str:
+    """The GPU's name on CUDA, the CPU's model otherwise."""
+    device = torch.device(device)
+    if device.type == "cuda" and torch.cuda.is_available():
+        return torch.cuda.get_device_name(device)
+    return cpu_model()
+
+
+def resolve_amp(amp: str, device: torch.device | str) -> str:
+    """The precision ``amp`` means on ``device``: ``"auto"`` becomes ``"bf16"`` where bf16 is native, else ``"none"``.
+
+    An explicit ``"bf16"`` on a CPU that emulates it is kept, with a warning naming the slowdown.
+    """
+    if amp not in AMP_CHOICES:
+        raise ValueError(f"amp must be one of {AMP_CHOICES}, got {amp!r}")
+    device_type = torch.device(device).type
+    if amp == "auto":
+        resolved = "bf16" if native_bf16(device_type) else "none"
+        logger.info("amp='auto' on %s (%s): %s", device_type, device_name(device), resolved)
+        return resolved
+    if amp == "bf16" and device_type == "cpu" and not native_bf16("cpu"):
+        warnings.warn(
+            f"amp='bf16' on a CPU without native bf16 ({cpu_model()}): its matmuls are emulated, "
+            f"~{EMULATED_BF16_SLOWDOWN}x slower than fp32 where measured; use amp='auto' or 'none'.",
+            stacklevel=3,
+        )
+    return amp
