@@ -14,6 +14,7 @@ the reference file's schema, summary.csv, summary.md and curves.png.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from sb3_mwm.benchmarking import (
     add_metaworld_arguments,
@@ -70,6 +71,7 @@ def main(argv=None) -> None:
             algo=args.algo,
             checkpoint_every=args.checkpoint_every,
             threads=args.threads,
+            command=" ".join(["python", "benchmarks/metaworld50.py", *(sys.argv[1:] if argv is None else argv)]),
             **metaworld_run_fields(args),
         )
     except ValueError as error:

@@ -144,6 +144,8 @@ class RunSpec:
     """Extra ``gym.make`` arguments (e.g. a short ``episode_length`` for quick checks; not the paper's protocol)."""
     label: str | None = None
     """Method name in records and plots (default: ``algo``), e.g. an ablation variant."""
+    command: str | None = None
+    """The command line that started the run, kept in its result (a resumed run keeps the first)."""
 
     @property
     def method(self) -> str:
@@ -292,6 +294,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             "returns": [],
             "finished": False,
             "budget": spec.budget,
+            "command": spec.command,
             **environment_record(str(model.device), model.config.preset, model.policy.amp),
         }
     # Training metrics as CSV, one file per resumed segment (SB3's CSV writer truncates an existing file).
@@ -467,10 +470,57 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
         "|" + "---|" * len(header),
     ]
     lines += ["| " + " | ".join([str(r[0])] + [f"{v:.3f}" for v in r[1:]]) + " |" for r in table_rows]
+    lines += ["", *points_table(results, reference if metric == "success_rates" else [], metric)]
     markdown = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(markdown)
     plot_curves(results, reference if metric == "success_rates" else [], out / "curves.png", metric)
     return markdown
+
+
+def _steps_label(step: int) -> str:
+    return f"{step / 1e6:g}M" if step >= 1_000_000 else f"{step // 1000}K"
+
+
+def points_table(results: list[dict], reference: list[dict], metric: str = "success_rates") -> list[str]:
+    """Markdown lines: each (task, method)'s mean over seeds at each evaluation point (the seeds' values in
+    brackets), the paper's MWM and DreamerV2 at our last point, and each run's wall time and precision.
+
+    Runs far shorter than the paper's budgets (e.g. 50K env steps on a CPU) are read here, point by
+    point, rather than with the paper's last-five-points metric.
+    """
+    by_key: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for record in results:
+        if record.get(metric):
+            by_key[record["task"], record["method"]].append(record)
+    steps = sorted({step for runs in by_key.values() for r in runs for step in r["steps"]})
+    shown = steps if len(steps) <= 10 else steps[-5:]
+    header = ["task", "method", "seeds", *(_steps_label(step) for step in shown)]
+    header += ["paper MWM", "paper DreamerV2", "minutes per run", "precision"]
+    lines = [
+        f"{'Success rate' if metric == 'success_rates' else 'Return'} at each evaluation point: mean over seeds "
+        "(each seed's value); the paper's columns are its mean over seeds at our last point.",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    for (task, method), runs in sorted(by_key.items()):
+        runs = sorted(runs, key=lambda r: r["seed"])
+        cells = [key_task(task) if task.startswith("metaworld_") else task, method, str(len(runs))]
+        for step in shown:
+            values = [r[metric][r["steps"].index(step)] for r in runs if step in r["steps"]]
+            cells.append(f"{np.mean(values):.2f} ({' / '.join(f'{v:.2f}' for v in values)})" if values else "—")
+        last = max(step for r in runs for step in r["steps"])
+        for paper_method in ("mwm", "dreamerv2"):
+            values = [
+                r[metric][r["steps"].index(last)]
+                for r in reference
+                if r["task"] == task and r["method"] == paper_method and last in r["steps"]
+            ]
+            cells.append(f"{np.mean(values):.2f}" if values else "—")
+        cells.append(" / ".join(f"{r.get('seconds', float('nan')) / 60:.0f}" for r in runs))
+        cells.append(" / ".join(sorted({str(r.get("amp")) for r in runs})))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def plot_curves(results: list[dict], reference: list[dict], path, metric: str = "success_rates") -> None:
@@ -490,9 +540,12 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
         for r in results:
             if r["task"] == task and r.get(metric):
                 curves[f"ours {r['method']}"].append((r["steps"], r[metric]))
+        # The paper's curves up to where ours end (a 50K-step CPU run is not drawn against 500K steps).
+        last = max((step for r in results if r["task"] == task for step in r["steps"]), default=None)
         for r in reference:
             if r["task"] == task:
-                curves[f"paper {r['method']}"].append((r["steps"], r[metric]))
+                keep = [i for i, step in enumerate(r["steps"]) if last is None or step <= last]
+                curves[f"paper {r['method']}"].append(([r["steps"][i] for i in keep], [r[metric][i] for i in keep]))
         for label, runs in sorted(curves.items()):
             length = min(len(s) for s, _ in runs)
             steps = np.asarray(runs[0][0][:length]) / 1e6

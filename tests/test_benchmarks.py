@@ -63,6 +63,10 @@ def test_smoke_run_writes_results_summary_and_plot(tmp_path):
     assert result["task"] == "metaworld_reach" and result["method"] == "mwm" and result["finished"]
     assert result["steps"] == [300, 500, 700, 900] and len(result["success_rates"]) == 4
     assert result["versions"]["metaworld"] == "3.1.1" and result["preset"] == "tiny" and result["device"] == "cpu"
+    assert result["cpu_model"] and isinstance(result["native_bf16"], bool) and result["amp"] == "none"
+    assert result["seconds"] > 0
+    assert result["command"] == " ".join(["python", "benchmarks/metaworld50.py", *SMOKE, "--out", str(tmp_path)])
+    assert (tmp_path / "runs" / "mwm_metaworld_reach_seed0" / "logs" / "segment0" / "progress.csv").exists()
     summary = (tmp_path / "summary.csv").read_text().splitlines()
     assert summary[0] == "task,ours_mwm,paper_mwm,paper_dreamerv2" and summary[1].startswith("metaworld_reach,")
     assert "| metaworld_reach |" in (tmp_path / "summary.md").read_text()
@@ -75,6 +79,21 @@ def test_smoke_run_writes_results_summary_and_plot(tmp_path):
         again.returncode == 0
         and json.loads((tmp_path / "runs" / "mwm_metaworld_reach_seed0" / "result.json").read_text()) == result
     )
+
+
+def test_points_table_reads_short_runs_point_by_point():
+    from sb3_mwm.benchmarking import points_table
+
+    runs = [
+        {"task": "metaworld_window_close", "method": "mwm", "seed": seed, "steps": [10_000, 30_000, 50_000],
+         "success_rates": rates, "seconds": 5400.0, "amp": "bf16"}
+        for seed, rates in ((0, [0.0, 0.6, 1.0]), (1, [0.0, 0.4, 0.8]))
+    ]  # fmt: skip
+    lines = points_table(runs, load_reference())
+    assert "| 10K | 30K | 50K | paper MWM | paper DreamerV2 | minutes per run | precision |" in lines[2]
+    row = lines[-1]
+    assert row.startswith("| window-close | mwm | 2 | 0.00 (0.00 / 0.00) | 0.50 (0.60 / 0.40) | 0.90 (1.00 / 0.80) |")
+    assert row.endswith("| 1.00 | 0.90 | 90 / 90 | bf16 |")  # the authors' means at 50K env steps
 
 
 def test_killed_run_resumes_from_its_checkpoint(tmp_path):
