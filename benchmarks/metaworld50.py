@@ -4,6 +4,7 @@
     python benchmarks/metaworld50.py --device cuda --workers 4  # 50 tasks x 5 seeds at the paper's budgets
     python benchmarks/metaworld50.py --tasks reach push --seeds 0 --budget-scale 0.01 --preset tiny
     python benchmarks/metaworld50.py --launcher ray --ray-address auto --device cuda
+    python benchmarks/metaworld50.py --summary-only --out benchmarks/results/learning_cpu   # tables from results
 
 Each (task, seed) run trains for the paper's budget (500K / 1M / 2M / 3M env steps), evaluates every
 20K env steps with 10 deterministic episodes (success = success at any step), checkpoints, and resumes
@@ -14,6 +15,8 @@ the reference file's schema, summary.csv, summary.md and curves.png.
 from __future__ import annotations
 
 import argparse
+import json
+import pathlib
 import sys
 
 from sb3_mwm.benchmarking import (
@@ -41,6 +44,9 @@ def parse_args(argv=None):
     parser.add_argument("--checkpoint-every", type=int, default=5, help="evaluation points between checkpoints")
     parser.add_argument("--threads", type=int, default=0, help="torch threads per worker (0: default)")
     parser.add_argument("--reference-only", action="store_true", help="aggregate the authors' curves; no training")
+    parser.add_argument(
+        "--summary-only", action="store_true", help="summarise the runs/*/result.json already in --out; no training"
+    )
     return parser.parse_args(argv)
 
 
@@ -62,6 +68,12 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     if args.reference_only:
         print_reference()
+        return
+    if args.summary_only:
+        results = [json.loads(path.read_text()) for path in sorted(pathlib.Path(args.out).glob("runs/*/result.json"))]
+        if not results:
+            raise SystemExit(f"no runs/*/result.json under {args.out}")
+        print(summarize(results, args.out))
         return
     try:
         specs = metaworld_specs(

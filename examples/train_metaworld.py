@@ -1,7 +1,7 @@
 """Train MWM on a Meta-World task from pixels, evaluate it next to a random policy, and save it.
 
-The defaults (the CPU-sized ``small`` preset on window-close for 10 000 policy steps = 20K env steps,
-fast rendering) are the README's Quickstart: see there for its measured time. The paper's run on a GPU:
+The defaults (the CPU-sized ``small`` preset on window-close for 15 000 policy steps = 30K env steps,
+fast rendering) are the README's Quickstart: see there for its measured time and result. The paper's run on a GPU:
 
     python examples/train_metaworld.py --task push --preset metaworld --steps 1000000 --no-fast-render
 
@@ -28,7 +28,7 @@ from sb3_mwm.envs import metaworld_env_id
 class Args:
     task: str = "window-close"
     """Meta-World task name (e.g. window-close, push, reach, drawer-close)."""
-    steps: int = 10_000
+    steps: int = 15_000
     """Policy steps to train for (each is 2 env steps; the first 5 000 are random exploration)."""
     preset: str = "small"
     """Model preset: small (CPU-sized), metaworld (the paper's) or tiny (tests)."""

@@ -96,6 +96,26 @@ def test_points_table_reads_short_runs_point_by_point():
     assert row.endswith("| 1.00 | 0.90 | 90 / 90 | bf16 |")  # the authors' means at 50K env steps
 
 
+def test_summary_only_tabulates_the_results_already_there(tmp_path, monkeypatch, capsys):
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import metaworld50
+
+    for seed, rates in ((0, [0.0, 1.0]), (1, [0.0, 0.6])):
+        folder = tmp_path / "runs" / f"mwm_metaworld_window_close_seed{seed}"
+        folder.mkdir(parents=True)
+        record = {"task": "metaworld_window_close", "method": "mwm", "seed": seed, "steps": [10_000, 50_000]}
+        record.update(success_rates=rates, returns=[0.0, 1.0], seconds=60.0, amp="bf16", preset="small")
+        (folder / "result.json").write_text(json.dumps(record))
+    metaworld50.main(["--summary-only", "--out", str(tmp_path)])
+    summary = (tmp_path / "summary.md").read_text()
+    assert (
+        "| window-close | mwm | 2 | 0.00 (0.00 / 0.00) | 0.80 (1.00 / 0.60) | 1.00 | 0.90 | 1 / 1 | bf16 |" in summary
+    )
+    assert (tmp_path / "curves.png").exists() and "window-close" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no runs"):
+        metaworld50.main(["--summary-only", "--out", str(tmp_path / "empty")])
+
+
 def test_killed_run_resumes_from_its_checkpoint(tmp_path):
     run = tmp_path / "runs" / "mwm_metaworld_reach_seed0"
     process = _run(tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
