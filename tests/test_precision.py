@@ -292,6 +292,7 @@ def fresh_bf16_check(monkeypatch):
     [
         (["amx_bf16", "avx512_bf16"], 0.2, True),  # AMX: bf16 several times faster
         (["avx512_bf16"], 0.6, True),
+        (["amx_bf16"], 3.0, True),  # a busy machine stretching one ~50 us timing does not flip it
         (["avx512_bf16"], 40.0, False),  # flags claim it, the matmul says emulated
         ([], 0.2, False),  # AVX2 only: no timing needed
         (None, 40.0, False),  # flags unknown (not Linux): the timing decides
@@ -317,6 +318,16 @@ def test_explicit_bf16_on_an_emulating_cpu_warns_with_the_slowdown(fresh_bf16_ch
         assert precision.resolve_amp("bf16", "cpu") == "bf16"
     with pytest.raises(ValueError, match="amp must be one of"):
         precision.resolve_amp("bfloat16", "cpu")
+
+
+def test_the_real_probe_agrees_with_the_flags_of_this_cpu(fresh_bf16_check):
+    precision = fresh_bf16_check
+    flags = precision.cpu_bf16_flags()
+    if flags is None:
+        pytest.skip("the CPU's flags are not readable here")
+    for _ in range(3):  # every time, not once by luck
+        precision.native_bf16.cache_clear()
+        assert precision.native_bf16("cpu") is bool(flags), flags
 
 
 def test_bf16_timing_probe_is_small_and_positive():

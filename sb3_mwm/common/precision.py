@@ -21,9 +21,11 @@ logger = logging.getLogger(__name__)
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 # Measured on an AVX2-only AMD EPYC (benchmarks/results/throughput.md): bf16 matmuls ~40x slower than fp32.
 EMULATED_BF16_SLOWDOWN = 40
-# bf16 counts as native when its matmul is at most this much slower than fp32's (AMX: ~6x faster,
-# AVX512-BF16: ~2x faster, emulated: ~40x slower).
-NATIVE_BF16_MAX_RATIO = 1.5
+# bf16 counts as native when its matmul is at most this much slower than fp32's: AMX runs it ~4-6x
+# faster, AVX512-BF16 ~2x, emulation ~40x slower. The threshold sits far from both, because a 256²
+# product takes only ~50 us here and a busy machine can stretch one timing several-fold (a 1.5x
+# threshold once picked fp32 on the AMX machine).
+NATIVE_BF16_MAX_RATIO = 8.0
 AMP_CHOICES = ("none", "bf16", "fp16", "auto")
 
 
@@ -63,7 +65,7 @@ def _matmul_seconds(dtype: torch.dtype, size: int, repeats: int) -> float:
     return best
 
 
-def bf16_to_fp32_time_ratio(size: int = 256, repeats: int = 3) -> float:
+def bf16_to_fp32_time_ratio(size: int = 256, repeats: int = 5) -> float:
     """Time of a ``size``² bf16 matmul over an fp32 one on this CPU (best of ``repeats``; ~50 ms where emulated)."""
     return _matmul_seconds(torch.bfloat16, size, repeats) / _matmul_seconds(torch.float32, size, repeats)
 
