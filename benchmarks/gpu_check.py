@@ -129,11 +129,13 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     env = _environment(pathlib.Path(args.wheels), pathlib.Path(args.site))
     env["SB3_MWM_TEST_DEVICE"] = args.device
+    sys.path[:0] = env["PYTHONPATH"].split(os.pathsep)  # this process too imports the package (and its wheels)
+    from sb3_mwm.benchmarking import environment_record
+    from sb3_mwm.common.precision import native_bf16
+
     python = sys.executable
     throughput = [python, "benchmarks/throughput.py", "--algos", "mwm", "dreamerv2", "--preset", args.preset]
     throughput += ["--iterations", str(args.iterations), "--device", args.device]
-    from sb3_mwm.common.precision import native_bf16
-
     # bf16 only where the device runs it natively (an AVX2-only CPU emulates it ~40x slower).
     amps = ["none", "bf16", "fp16"] if cuda else ["none", "bf16"] if native_bf16("cpu") else ["none"]
     # (name, command, cap as a share of the budget). The eager throughput, the result a GPU session is
@@ -160,9 +162,6 @@ def main(argv=None) -> int:
             1.0,
         ),
     ]
-    sys.path[:0] = env["PYTHONPATH"].split(os.pathsep)  # this process too reads the versions
-    from sb3_mwm.benchmarking import environment_record
-
     record = {"steps": [], "budget_s": args.budget_s, **environment_record(args.device, args.preset)}
     if cuda:
         record["cuda"] = {"torch_cuda": torch.version.cuda, "capability": list(torch.cuda.get_device_capability())}
