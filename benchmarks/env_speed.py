@@ -12,7 +12,6 @@ import argparse
 import json
 import multiprocessing as mp
 import pathlib
-import sys
 import time
 
 ENVS = ["MetaWorldPush-v2", "DMCWalkerWalk-v0"]
@@ -56,9 +55,10 @@ def main() -> None:
                 rate = pool.apply(_worker, ((env_id, fast, args.steps),))
             rows.append({"env": env_id, "visuals": "fast" if fast else "default", "policy_steps_per_s": round(rate, 1)})
             print(f"{env_id:<20} {rows[-1]['visuals']:<8} {rate:7.1f} policy steps/s")
-    from sb3_mwm.benchmarking import environment_record
+    from sb3_mwm.benchmarking import command_line, environment_record
 
-    meta = {"command": " ".join(["python", *sys.argv]), "steps": args.steps, **environment_record("cpu", None)}
+    meta = {"command": command_line("benchmarks/env_speed.py", None), "steps": args.steps}
+    meta.update(environment_record("cpu", None))
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "env_speed.json").write_text(json.dumps({"results": rows, **meta}, indent=2))

@@ -17,12 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
 
 from sb3_mwm.benchmarking import (
     add_metaworld_arguments,
     add_run_arguments,
     budget_groups,
+    command_line,
     headline,
     load_reference,
     metaworld_run_fields,
@@ -83,7 +83,7 @@ def main(argv=None) -> None:
             algo=args.algo,
             checkpoint_every=args.checkpoint_every,
             threads=args.threads,
-            command=" ".join(["python", "benchmarks/metaworld50.py", *(sys.argv[1:] if argv is None else argv)]),
+            command=command_line("benchmarks/metaworld50.py", argv),
             **metaworld_run_fields(args),
         )
     except ValueError as error:

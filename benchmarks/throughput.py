@@ -22,7 +22,6 @@ import math
 import pathlib
 import resource
 import statistics
-import sys
 import time
 from collections import defaultdict
 
@@ -33,7 +32,7 @@ from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode, bmm_flop, flop_registry, register_flop_formula, sdpa_flop_count
 
 from sb3_mwm import MWM, DreamerV2
-from sb3_mwm.benchmarking import environment_record
+from sb3_mwm.benchmarking import command_line, environment_record
 from sb3_mwm.common.policies import AMP_DTYPES, COMPILE_MODES
 
 
@@ -476,7 +475,7 @@ def main(argv=None) -> None:
             }
             for amp, speedups in report["speedup_over_fp32"].items():
                 print(f"{amp} over fp32: " + ", ".join(f"{algo} {x:.2f}x" for algo, x in speedups.items()))
-    report["command"] = " ".join(["python", "benchmarks/throughput.py", *(sys.argv[1:] if argv is None else argv)])
+    report["command"] = command_line("benchmarks/throughput.py", argv)
     if args.json:
         pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.json).write_text(json.dumps(report, indent=1))

@@ -78,9 +78,10 @@ def main() -> None:
     model = MWM(
         env, preset=args.preset, seed=args.seed, device=args.device, tensorboard_log=args.tensorboard, verbose=0
     )
+    precision = "fp32" if model.policy.amp == "none" else model.policy.amp
     print(
         f"MWM ({args.preset} preset) on {env_id} for {args.steps} policy steps on {device_name(model.device)} "
-        f"({model.device}, {'bf16' if model.policy.amp == 'bf16' else 'fp32'}, {torch.get_num_threads()} threads)"
+        f"({model.device}, {precision}, {torch.get_num_threads()} threads)"
     )
 
     start = time.time()

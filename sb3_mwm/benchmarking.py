@@ -78,7 +78,8 @@ def headline(scores: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]
 
 
 def _budget_label(budget: int) -> str:
-    return f"{budget // 1_000_000}M" if budget >= 1_000_000 else f"{budget // 1000}K"
+    """Env steps as "500K", "1M", "1.01M" (budgets and evaluation points alike)."""
+    return f"{budget / 1_000_000:g}M" if budget >= 1_000_000 else f"{budget // 1000}K"
 
 
 # --- provenance ---
@@ -110,6 +111,13 @@ def environment_record(device: str, preset: str | None, amp: str | None = None) 
         "git_commit": commit or None,
         "preset": preset,
     }
+
+
+def command_line(script: str, argv: list[str] | None) -> str:
+    """The command that ran ``script`` (``argv`` as given to its ``main``, else ``sys.argv``), for its results."""
+    import sys
+
+    return " ".join(["python", script, *(sys.argv[1:] if argv is None else argv)])
 
 
 # --- one resumable run ---
@@ -300,7 +308,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     # Training metrics as CSV, one file per resumed segment (SB3's CSV writer truncates an existing file).
     from stable_baselines3.common.logger import configure
 
-    segment = len(list((folder / "logs").glob("segment*"))) if (folder / "logs").exists() else 0
+    segment = len(list((folder / "logs").glob("segment*")))
     model.set_logger(configure(str(folder / "logs" / f"segment{segment}"), ["csv"]))
     # Evaluate on the training env itself (one env per process: several Meta-World renderers in one
     # process corrupt frames upstream); the next learn() resets it and starts a new replay episode.
@@ -477,10 +485,6 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
     return markdown
 
 
-def _steps_label(step: int) -> str:
-    return f"{step / 1e6:g}M" if step >= 1_000_000 else f"{step // 1000}K"
-
-
 def points_table(results: list[dict], reference: list[dict], metric: str = "success_rates") -> list[str]:
     """Markdown lines: each (task, method)'s mean over seeds at each evaluation point (the seeds' values in
     brackets), the paper's MWM and DreamerV2 at our last point, and each run's wall time and precision.
@@ -494,7 +498,7 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
             by_key[record["task"], record["method"]].append(record)
     steps = sorted({step for runs in by_key.values() for r in runs for step in r["steps"]})
     shown = steps if len(steps) <= 10 else steps[-5:]
-    header = ["task", "method", "seeds", *(_steps_label(step) for step in shown)]
+    header = ["task", "method", "seeds", *(_budget_label(step) for step in shown)]
     header += ["paper MWM", "paper DreamerV2", "minutes per run", "precision"]
     lines = [
         f"{'Success rate' if metric == 'success_rates' else 'Return'} at each evaluation point: mean over seeds "

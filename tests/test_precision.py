@@ -278,7 +278,7 @@ def test_bf16_keeps_bf16_states_and_forms_distributions_in_fp32(policy_class, ov
 
 
 @pytest.fixture
-def fresh_bf16_check(monkeypatch):
+def fresh_bf16_check():
     """native_bf16 re-evaluated under the test's patches (it is cached per process)."""
     from sb3_mwm.common import precision
 

@@ -29,28 +29,28 @@ NATIVE_BF16_MAX_RATIO = 8.0
 AMP_CHOICES = ("none", "bf16", "fp16", "auto")
 
 
-def cpu_model() -> str:
-    """The CPU's model name (e.g. ``"Intel(R) Xeon(R) Processor"``), or the platform's word for it."""
+def _cpuinfo(field: str) -> str | None:
+    """The first ``field : value`` of /proc/cpuinfo, or ``None`` where it is not readable (not Linux)."""
     try:
         for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith(field):
                 return line.split(":", 1)[1].strip()
     except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown CPU"
+        return None
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (e.g. ``"Intel(R) Xeon(R) Processor"``), or the platform's word for it."""
+    return _cpuinfo("model name") or platform.processor() or platform.machine() or "unknown CPU"
 
 
 def cpu_bf16_flags() -> list[str] | None:
     """The CPU's bf16 instruction flags (``amx_bf16``, ``avx512_bf16``), or ``None`` where unknown (not Linux)."""
-    try:
-        text = pathlib.Path("/proc/cpuinfo").read_text()
-    except OSError:
+    flags = _cpuinfo("flags")
+    if flags is None:
         return None
-    flags: set[str] = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-    return [flag for flag in BF16_CPU_FLAGS if flag in flags]
+    return [flag for flag in BF16_CPU_FLAGS if flag in flags.split()]
 
 
 def _matmul_seconds(dtype: torch.dtype, size: int, repeats: int) -> float:
