@@ -442,7 +442,12 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
     out.mkdir(parents=True, exist_ok=True)
     reference = load_reference() if reference is None else reference
     ours = per_task_scores(results, metric)
-    paper = per_task_scores(reference, metric) if metric == "success_rates" else {}
+    last_steps: dict[str, int] = {}
+    for record in results:
+        if record.get("steps"):
+            last_steps[record["task"]] = max(last_steps.get(record["task"], 0), max(record["steps"]))
+    clipped = clip_reference(reference, last_steps)
+    paper = per_task_scores(clipped, metric) if metric == "success_rates" else {}
     methods = sorted(ours)
     tasks = sorted({r["task"] for r in results})
     header = ["task", *(f"ours_{m}" for m in methods), "paper_mwm", "paper_dreamerv2"]
@@ -468,9 +473,16 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
         for row in table_rows:
             handle.write(",".join([str(row[0])] + [f"{v:.4f}" for v in row[1:]]) + "\n")
     record = results[0] if results else {}
+    short = sum(len(r["steps"]) for r in clipped) < sum(len(r["steps"]) for r in reference if r["task"] in last_steps)
     lines = [
         f"Final score: mean of each run's last {FINAL_POINTS} evaluation points, averaged over seeds "
-        f"({'success rate' if metric == 'success_rates' else 'episode return'}).",
+        f"({'success rate' if metric == 'success_rates' else 'episode return'})."
+        + (
+            " Runs shorter than the paper's budget are set against the paper's curves cut at the runs' last step "
+            "(its points up to there, the same metric), not against its full-budget score."
+            if short
+            else ""
+        ),
         f"Ours: preset {record.get('preset')}, device {record.get('device_name')}, commit {record.get('git_commit')}, "
         f"versions {json.dumps(record.get('versions', {}))}.",
         "",
@@ -483,6 +495,21 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
     (out / "summary.md").write_text(markdown)
     plot_curves(results, reference if metric == "success_rates" else [], out / "curves.png", metric)
     return markdown
+
+
+def clip_reference(reference: list[dict], last_steps: dict[str, int]) -> list[dict]:
+    """The reference records of the tasks in ``last_steps``, each curve cut at that task's last step, so
+    that a run shorter than the paper's budget (e.g. 50K env steps on a CPU) meets the paper at the same
+    point rather than at its full-budget score."""
+    clipped = []
+    for record in reference:
+        if record["task"] not in last_steps:
+            continue
+        keep = [i for i, step in enumerate(record["steps"]) if step <= last_steps[record["task"]]]
+        clipped.append(
+            {**record, **{key: [record[key][i] for i in keep] for key in ("steps", "success_rates") if key in record}}
+        )
+    return clipped
 
 
 def points_table(results: list[dict], reference: list[dict], metric: str = "success_rates") -> list[str]:
@@ -539,6 +566,9 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     rows = int(np.ceil(len(tasks) / columns))
     figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False)
     styles = {"paper mwm": ("tab:blue", "--"), "paper dreamerv2": ("tab:orange", "--")}
+    # Thousands for CPU-length runs (a 50K-step run reads 10-50 K, not 0.01-0.05 M).
+    longest = max((step for r in results for step in r.get("steps", [])), default=0)
+    scale, unit = (1e3, "K") if longest <= 200_000 else (1e6, "M")
     for ax, task in zip(axes.flat, tasks):
         curves = defaultdict(list)
         for r in results:
@@ -552,14 +582,14 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
                 curves[f"paper {r['method']}"].append(([r["steps"][i] for i in keep], [r[metric][i] for i in keep]))
         for label, runs in sorted(curves.items()):
             length = min(len(s) for s, _ in runs)
-            steps = np.asarray(runs[0][0][:length]) / 1e6
+            steps = np.asarray(runs[0][0][:length]) / scale
             values = np.array([v[:length] for _, v in runs])
             color, style = styles.get(label, ("tab:green" if "mwm" in label else "tab:red", "-"))
             ax.plot(steps, values.mean(0), style, color=color, label=label, linewidth=1.5)
             if len(runs) > 1:
                 ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.15)
         ax.set_title(key_task(task) if task.startswith("metaworld_") else task, fontsize=9)
-        ax.set_xlabel("env steps (M)", fontsize=8)
+        ax.set_xlabel(f"env steps ({unit})", fontsize=8)
         if metric == "success_rates":
             ax.set_ylim(-0.05, 1.05)
         ax.tick_params(labelsize=7)

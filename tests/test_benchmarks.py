@@ -112,6 +112,11 @@ def test_summary_only_tabulates_the_results_already_there(tmp_path, monkeypatch,
         "| window-close | mwm | 2 | 0.00 (0.00 / 0.00) | 0.80 (1.00 / 0.60) | 1.00 | 0.90 | 1 / 1 | bf16 |" in summary
     )
     assert (tmp_path / "curves.png").exists() and "window-close" in capsys.readouterr().out
+    # The final-score table sets a 50K-step run against the paper's curves cut at 50K (its 10K / 30K / 50K
+    # points: 0.58 for MWM, 0.55 for DreamerV2 over the five seeds), not against its 500K score.
+    rows = dict(line.split(",", 1) for line in (tmp_path / "summary.csv").read_text().splitlines())
+    assert rows["metaworld_window_close"] == "0.4000,0.5800,0.5467"
+    assert "cut at the runs' last step" in summary
     with pytest.raises(SystemExit, match="no runs"):
         metaworld50.main(["--summary-only", "--out", str(tmp_path / "empty")])
 
