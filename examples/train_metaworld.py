@@ -56,19 +56,20 @@ def parse_args() -> Args:
     return Args(**vars(parser.parse_args()))
 
 
-def random_success_rate(env: gym.Env, episodes: int, seed: int) -> float:
-    """Success rate of uniform random actions over the evaluation's episodes (the same reset seeds)."""
-    successes = 0
+def random_policy(env: gym.Env, episodes: int, seed: int) -> tuple[float, float]:
+    """Success rate and mean return of uniform random actions over the evaluation's episodes (same reset seeds)."""
+    successes, total = 0, 0.0
     env.action_space.seed(seed)
     for episode in range(episodes):
         env.reset(seed=seed + episode)
         done, success = False, False
         while not done:
-            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            _, reward, terminated, truncated, info = env.step(env.action_space.sample())
             success = success or bool(info.get("success", False))
+            total += float(reward)
             done = terminated or truncated
         successes += success
-    return successes / max(episodes, 1)
+    return successes / max(episodes, 1), total / max(episodes, 1)
 
 
 def main() -> None:
@@ -93,10 +94,10 @@ def main() -> None:
     results = rollout(model, eval_env, episodes=args.eval_episodes, deterministic=True, seed=10_000)
     success_rate = sum(r["success"] for r in results) / len(results)
     mean_return = sum(r["return"] for r in results) / len(results)
-    random_rate = random_success_rate(eval_env, args.eval_episodes, seed=10_000)
+    random_rate, random_return = random_policy(eval_env, args.eval_episodes, seed=10_000)
     print(
-        f"Evaluation over {args.eval_episodes} episodes: return {mean_return:.1f}, success rate {success_rate:.2f} "
-        f"(a random policy on the same episodes: {random_rate:.2f})"
+        f"Evaluation over {args.eval_episodes} episodes: success rate {success_rate:.2f}, return {mean_return:.0f} "
+        f"(a random policy on the same episodes: success rate {random_rate:.2f}, return {random_return:.0f})"
     )
 
     model.save(args.save)
