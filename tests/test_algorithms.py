@@ -137,12 +137,14 @@ def test_predict_carries_the_rssm_state_and_evaluate_policy_works(algo):
     model.learn(80)
     env = PixelPointMass(episode_length=20)
     obs, _ = env.reset(seed=0)
+    torch.manual_seed(0)
     action, state = model.predict(obs, deterministic=True)
     assert action.shape == (2,) and np.all(np.abs(action) <= 1)
     deter, stoch, prev_action = state
     assert deter.shape == (1, model.config.deter) and prev_action.shape == (1, 2)
     again, state2 = model.predict(obs, state=state, episode_start=np.array([False]), deterministic=True)
     assert not np.allclose(state2[0], deter)  # the state moved on
+    torch.manual_seed(0)
     fresh, _ = model.predict(obs, state=state, episode_start=np.array([True]), deterministic=True)
     np.testing.assert_allclose(fresh, action, atol=1e-6)  # episode_start resets to the initial state
     batch_obs = np.stack([obs, obs, obs])
@@ -150,6 +152,38 @@ def test_predict_carries_the_rssm_state_and_evaluate_policy_works(algo):
     assert actions.shape == (3, 2) and states[0].shape[0] == 3
     mean_return, _ = evaluate_policy(model, PixelPointMass(episode_length=20), n_eval_episodes=2, warn=False)
     assert np.isfinite(mean_return)
+
+
+@algos
+def test_deterministic_predict_samples_the_posterior_unless_eval_state_mean(algo):
+    obs, _ = PixelPointMass(episode_length=20).reset(seed=0)
+    sampled = fast_model(algo)  # untrained: a near-uniform posterior, so two samples differ
+    stochs = [sampled.predict(obs, deterministic=True)[1][1] for _ in range(3)]
+    assert not all(np.array_equal(stochs[0], other) for other in stochs[1:])
+    torch.manual_seed(5)
+    first = sampled.predict(obs, deterministic=True)
+    torch.manual_seed(5)
+    again = sampled.predict(obs, deterministic=True)
+    assert np.array_equal(first[0], again[0]) and np.array_equal(first[1][1], again[1][1])
+    mean = fast_model(algo, eval_state_mean=True)
+    stochs = [mean.predict(obs, deterministic=True)[1][1] for _ in range(3)]
+    assert all(np.array_equal(stochs[0], other) for other in stochs[1:])
+    # Exploration samples the posterior either way.
+    explore = [mean.predict(obs, deterministic=False)[1][1] for _ in range(3)]
+    assert not all(np.array_equal(explore[0], other) for other in explore[1:])
+
+
+def test_seeded_rollout_repeats_and_leaves_the_callers_generator_alone():
+    from sb3_mwm.common.visuals import rollout
+
+    model = fast_model(MWM)
+    torch.manual_seed(1)
+    expected = torch.rand(1)
+    torch.manual_seed(1)
+    first = rollout(model, PixelPointMass(episode_length=10), episodes=2, seed=7)
+    assert torch.equal(torch.rand(1), expected)  # an evaluation does not shift training's draws
+    again = rollout(model, PixelPointMass(episode_length=10), episodes=2, seed=7)
+    assert all(np.array_equal(a["actions"], b["actions"]) for a, b in zip(first, again))
 
 
 def test_predict_refuses_frames_that_are_not_uint8():

@@ -90,6 +90,10 @@ class MWMConfig:
     actor_min_std: float = 0.1
     actor_max_std: float = 1.0
     target_update_every: int = 100
+    eval_state_mean: bool = False
+    """``predict(deterministic=True)`` takes the actor's mode; with ``False`` (the authors' evaluation, their
+    ``eval_state_mean``) it samples the RSSM posterior, as training does; ``True`` takes the posterior's mode
+    too, so that deterministic actions repeat exactly without seeding torch."""
     reward_norm_momentum: float | None = 0.99
     """Imagined rewards divided by a running mean of their magnitude; ``None`` turns it off (DMC)."""
 

@@ -212,14 +212,14 @@ class DreamerPolicy(BasePolicy):
         first = torch.as_tensor(np.asarray(is_first, np.float32), device=self.device)
         embed = self.embed_frames(frames[:, None])[:, 0]  # (n, E)
         rssm = self.world_model.rssm
-        # Exploration samples the posterior, as the authors' code does. deterministic=True takes its mode
-        # (the authors sample it at evaluation too), so that deterministic actions are exactly reproducible.
+        # Training samples the posterior, and so does evaluation unless eval_state_mean (the authors' protocol):
+        # measured on window-close, the posterior's mode acts worse than its samples (learning_cpu/README.md).
         post, _ = rssm.obs_step(
             {"deter": deter, "stoch": stoch, "logits": stoch.view(-1, rssm.stoch, rssm.classes)},
             prev_action,
             embed,
             first,
-            sample=not deterministic,
+            sample=not (deterministic and self.config.eval_state_mean),
         )
         policy = self.actor_critic.actor(rssm.feature(post))
         action = policy.mode() if deterministic else policy.rsample()
@@ -250,7 +250,9 @@ class DreamerPolicy(BasePolicy):
         """Actions for observations, carrying the RSSM state like sb3-contrib's RecurrentPPO.
 
         ``state`` is ``(deter, stoch, prev_action)`` per env (``None`` starts fresh); envs whose
-        ``episode_start`` is set restart from the zero state.
+        ``episode_start`` is set restart from the zero state. ``deterministic=True`` takes the actor's mode
+        and, unless the config's ``eval_state_mean``, samples the posterior as the authors' evaluation does
+        (seed torch to repeat it exactly).
         """
         self.set_training_mode(False)
         frames, vectorized = self.frames_from_obs(observation)

@@ -44,7 +44,19 @@ def rollout(model, env: gym.Env, episodes: int = 1, deterministic: bool = True, 
 
     Returns a list of dicts with ``observations`` (T+1, H, W, C) uint8, ``actions`` (T, A) in [-1, 1]
     (the policy's scale), ``return``, ``success`` and, with ``render``, ``frames`` from ``env.render()``.
+    With a ``seed``, episode ``k`` resets the env with ``seed + k`` and torch's generator starts from
+    ``seed`` (the posterior is sampled), so the rollout repeats exactly; the caller's generator state is
+    restored afterwards, so that a run's training draws are the same with or without evaluations.
     """
+    device = getattr(model, "device", torch.device("cpu"))
+    cuda = [torch.cuda.current_device() if device.index is None else device.index] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda):
+        if seed is not None:
+            torch.manual_seed(seed)
+        return _rollout(model, env, episodes, deterministic, seed, render)
+
+
+def _rollout(model, env: gym.Env, episodes: int, deterministic: bool, seed: int | None, render: bool) -> list[dict]:
     results = []
     for episode in range(episodes):
         obs, _ = env.reset(seed=None if seed is None else seed + episode)
