@@ -212,8 +212,8 @@ class DreamerPolicy(BasePolicy):
         first = torch.as_tensor(np.asarray(is_first, np.float32), device=self.device)
         embed = self.embed_frames(frames[:, None])[:, 0]  # (n, E)
         rssm = self.world_model.rssm
-        # Training samples the posterior, and so does evaluation unless eval_state_mean (the authors' protocol):
-        # measured on window-close, the posterior's mode acts worse than its samples (learning_cpu/README.md).
+        # Training samples the posterior, and so does evaluation unless eval_state_mean (the authors' protocol;
+        # on window-close the posterior's mode scored lower than its samples, learning_cpu/README.md).
         post, _ = rssm.obs_step(
             {"deter": deter, "stoch": stoch, "logits": stoch.view(-1, rssm.stoch, rssm.classes)},
             prev_action,
