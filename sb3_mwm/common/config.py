@@ -157,7 +157,7 @@ PRESETS: dict[str, dict] = {
     "metaworld": {},
     "dmc": {"batch_size": 16, "reward_norm_momentum": None, "prioritize_ends": False},
     "rlbench": {"kl_scale": 0.1, "free_bits": 0.1, "discount_head": True},
-    # Sized for a CPU: one 50K-env-step Meta-World run in ~90 minutes on one core with native bf16
+    # Sized for a CPU: one 50K-env-step Meta-World run in ~2 hours on one core with native bf16
     # (README, "Presets"). The paper's structure and schedule are unchanged; only widths, depths,
     # batches and the AE's initialisation are smaller.
     "small": {
@@ -178,7 +178,9 @@ PRESETS: dict[str, dict] = {
         "classes": 16,
         "units": 256,
         "mlp_layers": 2,
-        "batch_size": 16,
+        # 24 x 32 = 768 replayed steps per update (the paper: 2 500). 16 x 32 ran in ~88 minutes but learned
+        # window-close more slowly (mean success over 20K-50K 0.33 against 0.58; benchmarks/results/learning_cpu).
+        "batch_size": 24,
         "batch_length": 32,
         # 250K policy steps: the paper's smallest Meta-World budget (500K env steps), 3 GiB of frames.
         "buffer_size": 250_000,
