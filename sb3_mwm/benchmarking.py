@@ -464,7 +464,7 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
                 groups.append(
                     [f"group {_budget_label(budget)} ({len(present)} tasks)"]
                     + [np.mean([ours[m].get(k, np.nan) for k in present]) for m in methods]
-                    + [np.mean([paper[p][k] for k in present]) for p in ("mwm", "dreamerv2")]
+                    + [np.mean([paper.get(p, {}).get(k, np.nan) for k in present]) for p in ("mwm", "dreamerv2")]
                 )
     overall = ["all"] + [np.nanmean([r[1 + i] for r in rows]) for i in range(len(methods) + 2)]
     table_rows = rows + groups + [overall]
