@@ -442,10 +442,7 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
     out.mkdir(parents=True, exist_ok=True)
     reference = load_reference() if reference is None else reference
     ours = per_task_scores(results, metric)
-    last_steps: dict[str, int] = {}
-    for record in results:
-        if record.get("steps"):
-            last_steps[record["task"]] = max(last_steps.get(record["task"], 0), max(record["steps"]))
+    last_steps = task_last_steps(results)
     clipped = clip_reference(reference, last_steps)
     paper = per_task_scores(clipped, metric) if metric == "success_rates" else {}
     methods = sorted(ours)
@@ -495,6 +492,15 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
     (out / "summary.md").write_text(markdown)
     plot_curves(results, reference if metric == "success_rates" else [], out / "curves.png", metric)
     return markdown
+
+
+def task_last_steps(results: list[dict]) -> dict[str, int]:
+    """Each task's last evaluated step over its runs; a task whose runs have no evaluation point yet is absent."""
+    last_steps: dict[str, int] = {}
+    for record in results:
+        if record.get("steps"):
+            last_steps[record["task"]] = max(last_steps.get(record["task"], 0), max(record["steps"]))
+    return last_steps
 
 
 def clip_reference(reference: list[dict], last_steps: dict[str, int]) -> list[dict]:
@@ -566,6 +572,9 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     rows = int(np.ceil(len(tasks) / columns))
     figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False)
     styles = {"paper mwm": ("tab:blue", "--"), "paper dreamerv2": ("tab:orange", "--")}
+    # The paper's curves up to where ours end, by summarize's rule (a 50K-step CPU run is not drawn against
+    # 500K steps; a task with no evaluation point yet gets no paper curve, as it gets no paper score).
+    clipped = clip_reference(reference, task_last_steps(results))
     # Thousands for CPU-length runs (a 50K-step run reads 10-50 K, not 0.01-0.05 M).
     longest = max((step for r in results for step in r.get("steps", [])), default=0)
     scale, unit = (1e3, "K") if longest <= 200_000 else (1e6, "M")
@@ -574,12 +583,9 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
         for r in results:
             if r["task"] == task and r.get(metric):
                 curves[f"ours {r['method']}"].append((r["steps"], r[metric]))
-        # The paper's curves up to where ours end (a 50K-step CPU run is not drawn against 500K steps).
-        last = max((step for r in results if r["task"] == task for step in r["steps"]), default=None)
-        for r in reference:
-            if r["task"] == task:
-                keep = [i for i, step in enumerate(r["steps"]) if last is None or step <= last]
-                curves[f"paper {r['method']}"].append(([r["steps"][i] for i in keep], [r[metric][i] for i in keep]))
+        for r in clipped:
+            if r["task"] == task and r["steps"]:
+                curves[f"paper {r['method']}"].append((r["steps"], r[metric]))
         for label, runs in sorted(curves.items()):
             length = min(len(s) for s, _ in runs)
             steps = np.asarray(runs[0][0][:length]) / scale

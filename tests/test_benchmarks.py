@@ -96,6 +96,22 @@ def test_points_table_reads_short_runs_point_by_point():
     assert row.endswith("| 1.00 | 0.90 | 90 / 90 | bf16 |")  # the authors' means at 50K env steps
 
 
+def test_paper_curves_are_cut_at_each_tasks_last_evaluated_step():
+    from sb3_mwm.benchmarking import clip_reference, task_last_steps
+
+    runs = [
+        {"task": "metaworld_window_close", "steps": [10_000, 30_000]},
+        {"task": "metaworld_window_close", "steps": [10_000, 30_000, 50_000]},
+        {"task": "metaworld_reach", "steps": []},  # just started: no evaluation point yet
+    ]
+    last = task_last_steps(runs)
+    assert last == {"metaworld_window_close": 50_000}
+    clipped = clip_reference(load_reference(), last)
+    assert {r["task"] for r in clipped} == {"metaworld_window_close"}  # reach gets no paper curve nor score
+    for record in clipped:
+        assert record["steps"] == [10_000, 30_000, 50_000] and len(record["success_rates"]) == 3
+
+
 def test_summary_only_tabulates_the_results_already_there(tmp_path, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     import metaworld50
