@@ -363,25 +363,32 @@ def _run_in_worker(spec: RunSpec) -> dict:
     return run_one(spec)
 
 
-def _status(specs: list[RunSpec], done: set[str], running: set[str], started: float) -> str:
-    total_steps = done_steps = 0
-    lines = []
+def _policy_steps(specs: list[RunSpec], done: set[str]) -> dict[str, int]:
+    """Policy steps each run has reached (its budget once finished), from its progress file."""
+    steps = {}
     for spec in specs:
-        steps = spec.eval_points()[-1]
-        total_steps += steps
         progress_file = spec.folder / "progress.json"
         current = json.loads(progress_file.read_text())["policy_steps"] if progress_file.exists() else 0
-        done_steps += steps if spec.name in done else current
-        if spec.name in running:
-            lines.append(f"  {spec.name}: {current:,}/{steps:,} policy steps")
+        steps[spec.name] = spec.eval_points()[-1] if spec.name in done else current
+    return steps
+
+
+def _status(specs: list[RunSpec], done: set[str], running: set[str], started: float, start_steps: int = 0) -> str:
+    """One status block; the ETA counts only the steps made since `started` (a resumed run's earlier
+    steps were made in another session and say nothing about this one's speed)."""
+    steps = _policy_steps(specs, done)
+    total_steps = sum(spec.eval_points()[-1] for spec in specs)
+    done_steps = sum(steps.values())
+    lines = [f"  {s.name}: {steps[s.name]:,}/{s.eval_points()[-1]:,} policy steps" for s in specs if s.name in running]
     elapsed = time.time() - started
-    rate = done_steps / elapsed if elapsed > 0 and done_steps else 0.0
-    eta = (total_steps - done_steps) / rate if rate else float("nan")
+    made = done_steps - start_steps
+    rate = made / elapsed if elapsed > 0 and made > 0 else 0.0
     queued = len(specs) - len(done) - len(running)
     head = f"runs done {len(done)} / running {len(running)} / queued {queued}"
+    head += f" | {done_steps:,}/{total_steps:,} policy steps"
     if rate:
-        eta_text = f"{eta / 3600:.1f} h" if eta >= 3600 else f"{eta / 60:.0f} min"
-        head += f" | {done_steps:,}/{total_steps:,} policy steps | ETA {eta_text}"
+        eta = (total_steps - done_steps) / rate
+        head += f" | ETA {eta / 3600:.1f} h" if eta >= 3600 else f" | ETA {eta / 60:.0f} min"
     return "\n".join([head, *lines])
 
 
@@ -396,7 +403,7 @@ def run_all(
     """Run every spec (skipping finished ones) with N local worker processes or as Ray tasks."""
     pending = [s for s in specs if not (read_result(s) or {}).get("finished")]
     done = {s.name for s in specs} - {s.name for s in pending}
-    started = time.time()
+    started, start_steps = time.time(), sum(_policy_steps(specs, done).values())
     if launcher == "local":
         import multiprocessing as mp
 
@@ -409,7 +416,7 @@ def run_all(
                     futures.pop(name).get()  # re-raise a worker's error here
                     done.add(name)
                 running = set(list(futures)[:workers])
-                print_fn(_status(specs, done, running, started))
+                print_fn(_status(specs, done, running, started, start_steps))
                 if futures:
                     time.sleep(poll_seconds)
     elif launcher == "ray":
@@ -425,7 +432,7 @@ def run_all(
             for ref in ready:
                 ray.get(ref)
                 done.add(futures.pop(ref))
-            print_fn(_status(specs, done, set(futures.values()), started))
+            print_fn(_status(specs, done, set(futures.values()), started, start_steps))
     else:
         raise ValueError(f"launcher must be 'local' or 'ray', got {launcher!r}")
     return [read_result(spec) for spec in specs]

@@ -49,6 +49,27 @@ def test_eval_points_follow_the_papers_schedule():
     assert len(points) == 25 and points[0] == 5_000 and points[-1] == 245_000  # 10K, 30K, ..., 490K env steps
 
 
+def test_status_eta_counts_only_this_sessions_steps(tmp_path, monkeypatch):
+    from sb3_mwm import benchmarking
+
+    specs = [
+        RunSpec(env_id="MetaWorldReach-v2", task=f"t{i}", seed=0, budget=50_000, out=str(tmp_path)) for i in (0, 1)
+    ]
+    for spec, steps in zip(specs, (10_000, 5_000)):  # resumed: made in an earlier session
+        spec.folder.mkdir(parents=True)
+        (spec.folder / "progress.json").write_text(json.dumps({"policy_steps": steps}))
+    running = {s.name for s in specs}
+    now = 1_000.0
+    monkeypatch.setattr(benchmarking.time, "time", lambda: now)
+    start = sum(benchmarking._policy_steps(specs, set()).values())
+    assert "ETA" not in benchmarking._status(specs, set(), running, 400.0, start)  # no step made yet
+    (specs[0].folder / "progress.json").write_text(json.dumps({"policy_steps": 13_000}))
+    status = benchmarking._status(specs, set(), running, 400.0, start)
+    # 3 000 steps in 600 s: the 32 000 left take 6 400 s (counting the earlier 15 000 too would say 18 min).
+    assert "18,000/50,000 policy steps | ETA 1.8 h" in status, status
+    assert "t0_seed0: 13,000/25,000" in status and "t1_seed0: 5,000/25,000" in status
+
+
 def _run(out, *extra, **kwargs):
     env = {**os.environ, "MUJOCO_GL": "egl"}
     return subprocess.Popen([sys.executable, str(SCRIPT), *SMOKE, "--out", str(out), *extra], env=env, **kwargs)
