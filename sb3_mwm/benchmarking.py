@@ -567,8 +567,10 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
     return lines
 
 
-def plot_curves(results: list[dict], reference: list[dict], path, metric: str = "success_rates") -> None:
-    """One panel per task: our mean curve with the seeds' spread over the paper's MWM and DreamerV2."""
+def plot_curves(results: list[dict], reference: list[dict], path, metric: str = "success_rates") -> list[str]:
+    """One panel per task: our mean curve with the seeds' spread over the paper's MWM and DreamerV2.
+
+    Returns the legend's labels: every curve drawn in any panel, each with one colour in all panels."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -579,6 +581,10 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     rows = int(np.ceil(len(tasks) / columns))
     figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False)
     styles = {"paper mwm": ("tab:blue", "--"), "paper dreamerv2": ("tab:orange", "--")}
+    ours = sorted({f"ours {r['method']}" for r in results if r.get(metric)}, key=lambda m: (m != "ours mwm", m))
+    spare = iter(["tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"] * len(ours))
+    for label in ours:  # MWM green, DreamerV2 red, ablation variants the other colours
+        styles[label] = ({"ours mwm": "tab:green", "ours dreamerv2": "tab:red"}.get(label) or next(spare), "-")
     # The paper's curves up to where ours end, by summarize's rule (a 50K-step CPU run is not drawn against
     # 500K steps; a task with no evaluation point yet gets no paper curve, as it gets no paper score).
     clipped = clip_reference(reference, task_last_steps(results))
@@ -597,7 +603,7 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
             length = min(len(s) for s, _ in runs)
             steps = np.asarray(runs[0][0][:length]) / scale
             values = np.array([v[:length] for _, v in runs])
-            color, style = styles.get(label, ("tab:green" if "mwm" in label else "tab:red", "-"))
+            color, style = styles[label]
             ax.plot(steps, values.mean(0), style, color=color, label=label, linewidth=1.5)
             if len(runs) > 1:
                 ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.15)
@@ -608,8 +614,14 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(tasks) :]:
         ax.axis("off")
-    handles, labels = axes.flat[0].get_legend_handles_labels()
+    legend = {}  # every panel's curves: a method run on some tasks only is in the legend too
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(label, handle)
+    labels = sorted(legend)
     figure.tight_layout()
+    handles = [legend[label] for label in labels]
     figure.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4, fontsize=8)
     figure.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(figure)
+    return labels

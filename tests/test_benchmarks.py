@@ -133,6 +133,19 @@ def test_paper_curves_are_cut_at_each_tasks_last_evaluated_step():
         assert record["steps"] == [10_000, 30_000, 50_000] and len(record["success_rates"]) == 3
 
 
+def test_curves_legend_names_every_method_of_every_panel(tmp_path):
+    from sb3_mwm.benchmarking import plot_curves
+
+    runs = [  # DreamerV2 has run on window-close only, after MWM on both tasks
+        {"task": "metaworld_coffee_button", "method": "mwm", "steps": [10_000, 30_000], "success_rates": [0.0, 0.5]},
+        {"task": "metaworld_window_close", "method": "mwm", "steps": [10_000, 30_000], "success_rates": [0.0, 0.8]},
+        {"task": "metaworld_window_close", "method": "dreamerv2", "steps": [10_000], "success_rates": [0.0]},
+    ]
+    labels = plot_curves(runs, load_reference(), tmp_path / "curves.png")
+    assert labels == ["ours dreamerv2", "ours mwm", "paper dreamerv2", "paper mwm"]
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
+
+
 def test_summary_only_tabulates_the_results_already_there(tmp_path, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     import metaworld50
