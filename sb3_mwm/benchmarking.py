@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.metadata
+import itertools
 import json
 import os
 import pathlib
@@ -581,10 +582,10 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     rows = int(np.ceil(len(tasks) / columns))
     figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False)
     styles = {"paper mwm": ("tab:blue", "--"), "paper dreamerv2": ("tab:orange", "--")}
-    ours = sorted({f"ours {r['method']}" for r in results if r.get(metric)}, key=lambda m: (m != "ours mwm", m))
-    spare = iter(["tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"] * len(ours))
-    for label in ours:  # MWM green, DreamerV2 red, ablation variants the other colours
-        styles[label] = ({"ours mwm": "tab:green", "ours dreamerv2": "tab:red"}.get(label) or next(spare), "-")
+    fixed = {"ours mwm": "tab:green", "ours dreamerv2": "tab:red"}  # ablation variants: the spare colours
+    spare = itertools.cycle(["tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"])
+    for label in sorted({f"ours {r['method']}" for r in results if r.get(metric)}):
+        styles[label] = (fixed.get(label) or next(spare), "-")
     # The paper's curves up to where ours end, by summarize's rule (a 50K-step CPU run is not drawn against
     # 500K steps; a task with no evaluation point yet gets no paper curve, as it gets no paper score).
     clipped = clip_reference(reference, task_last_steps(results))
