@@ -461,18 +461,27 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
         row = [task, *(ours[m].get(task, float("nan")) for m in methods)]
         row += [paper.get("mwm", {}).get(task, float("nan")), paper.get("dreamerv2", {}).get(task, float("nan"))]
         rows.append(row)
+    # Means over tasks are taken over the tasks that every column has, so that a method run on fewer
+    # tasks is not set against the others on a different set of tasks.
+    complete = {row[0] for row in rows if not np.isnan(row[1:]).any()}
+
+    def mean_row(label: str, keys: list[str]) -> list:
+        kept = [row for row in rows if row[0] in keys and row[0] in complete]
+        if len(kept) < len(keys):
+            label += f" ({len(kept)} of {len(keys)} tasks: those with every column)"
+        else:
+            label += f" ({len(keys)} task{'s' if len(keys) != 1 else ''})"
+        return [label] + [
+            float(np.mean([row[1 + i] for row in kept])) if kept else float("nan") for i in range(len(header) - 1)
+        ]
+
     groups = []
     if metric == "success_rates":
         for budget, keys in budget_groups().items():
             present = [k for k in keys if k in tasks]
             if present:
-                groups.append(
-                    [f"group {_budget_label(budget)} ({len(present)} tasks)"]
-                    + [np.mean([ours[m].get(k, np.nan) for k in present]) for m in methods]
-                    + [np.mean([paper.get(p, {}).get(k, np.nan) for k in present]) for p in ("mwm", "dreamerv2")]
-                )
-    overall = ["all"] + [np.nanmean([r[1 + i] for r in rows]) for i in range(len(methods) + 2)]
-    table_rows = rows + groups + [overall]
+                groups.append(mean_row(f"group {_budget_label(budget)}", present))
+    table_rows = rows + groups + [mean_row("all", tasks)]
     with open(out / "summary.csv", "w") as handle:
         handle.write(",".join(header) + "\n")
         for row in table_rows:
@@ -488,18 +497,25 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
             if short
             else ""
         ),
-        f"Ours: preset {record.get('preset')}, device {record.get('device_name')}, commit {record.get('git_commit')}, "
-        f"versions {json.dumps(record.get('versions', {}))}.",
+        f"Ours: preset {_distinct(results, 'preset')}, device {_distinct(results, 'device_name')}, "
+        f"commit {_distinct(results, 'git_commit', 7)}, versions {json.dumps(record.get('versions', {}))}.",
         "",
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
     ]
-    lines += ["| " + " | ".join([str(r[0])] + [f"{v:.3f}" for v in r[1:]]) + " |" for r in table_rows]
+    lines += [
+        "| " + " | ".join([str(r[0])] + ["—" if np.isnan(v) else f"{v:.3f}" for v in r[1:]]) + " |" for r in table_rows
+    ]
     lines += ["", *points_table(results, reference if metric == "success_rates" else [], metric)]
     markdown = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(markdown)
     plot_curves(results, reference if metric == "success_rates" else [], out / "curves.png", metric)
     return markdown
+
+
+def _distinct(results: list[dict], key: str, chars: int | None = None) -> str:
+    """The distinct values of ``key`` (each cut to ``chars``), in order of first appearance, joined by " / "."""
+    return " / ".join(dict.fromkeys(str(r.get(key))[:chars] for r in results)) or "None"
 
 
 def task_last_steps(results: list[dict]) -> dict[str, int]:

@@ -133,6 +133,27 @@ def test_paper_curves_are_cut_at_each_tasks_last_evaluated_step():
         assert record["steps"] == [10_000, 30_000, 50_000] and len(record["success_rates"]) == 3
 
 
+def test_summary_means_compare_methods_on_the_same_tasks(tmp_path):
+    from sb3_mwm.benchmarking import summarize
+
+    def run(task, method, seed, rates, commit):
+        return {"task": task, "method": method, "seed": seed, "steps": [10_000, 50_000], "success_rates": rates,
+                "git_commit": commit, "preset": "small", "device_name": "cpu"}  # fmt: skip
+
+    runs = [  # DreamerV2 has not run on reach yet
+        run("metaworld_window_close", "mwm", 0, [0.0, 0.8], "a" * 40),
+        run("metaworld_reach", "mwm", 0, [0.0, 0.2], "b" * 40),
+        run("metaworld_window_close", "dreamerv2", 0, [0.0, 0.4], "b" * 40),
+    ]
+    markdown = summarize(runs, tmp_path)
+    rows = dict(line.split(",", 1) for line in (tmp_path / "summary.csv").read_text().splitlines())
+    # The means are over window-close only, the task both methods have: not 0.2 against 0.25.
+    overall = [float(v) for v in rows["all (1 of 2 tasks: those with every column)"].split(",")]
+    assert overall == [float(v) for v in rows["metaworld_window_close"].split(",")] and overall[:2] == [0.2, 0.4]
+    assert "| metaworld_reach | — | 0.100 |" in markdown  # no DreamerV2 run: a dash, not "nan"
+    assert "commit aaaaaaa / bbbbbbb" in markdown
+
+
 def test_curves_legend_names_every_method_of_every_panel(tmp_path):
     from sb3_mwm.benchmarking import plot_curves
 
