@@ -462,8 +462,10 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
         row += [paper.get("mwm", {}).get(task, float("nan")), paper.get("dreamerv2", {}).get(task, float("nan"))]
         rows.append(row)
     # Means over tasks are taken over the tasks that every column has, so that a method run on fewer
-    # tasks is not set against the others on a different set of tasks.
-    complete = {row[0] for row in rows if not np.isnan(row[1:]).any()}
+    # tasks is not set against the others on a different set of tasks. A column with no value at all (the
+    # paper's, for returns) is left out of that rule.
+    filled = [i for i in range(1, len(header)) if any(not np.isnan(row[i]) for row in rows)]
+    complete = {row[0] for row in rows if not any(np.isnan(row[i]) for i in filled)}
 
     def mean_row(label: str, keys: list[str]) -> list:
         kept = [row for row in rows if row[0] in keys and row[0] in complete]

@@ -152,6 +152,12 @@ def test_summary_means_compare_methods_on_the_same_tasks(tmp_path):
     assert overall == [float(v) for v in rows["metaworld_window_close"].split(",")] and overall[:2] == [0.2, 0.4]
     assert "| metaworld_reach | — | 0.100 |" in markdown  # no DreamerV2 run: a dash, not "nan"
     assert "commit aaaaaaa / bbbbbbb" in markdown
+    # Returns have no paper columns: the means are still over the tasks every method has.
+    for record in runs:
+        record["returns"] = [10 * v for v in record["success_rates"]]
+    summarize(runs, tmp_path / "returns", metric="returns", reference=[])
+    rows = dict(line.split(",", 1) for line in (tmp_path / "returns" / "summary.csv").read_text().splitlines())
+    assert rows["all (1 of 2 tasks: those with every column)"] == "2.0000,4.0000,nan,nan"
 
 
 def test_curves_legend_names_every_method_of_every_panel(tmp_path):
