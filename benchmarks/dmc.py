@@ -39,6 +39,7 @@ def main(argv=None) -> None:
             eval_every=args.eval_every,
             first_eval=args.eval_every,
             eval_episodes=args.eval_episodes,
+            eval_protocol=args.eval_protocol,
             overrides=parse_overrides(args.config),
         )
         for task in args.tasks

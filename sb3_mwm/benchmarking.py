@@ -93,12 +93,7 @@ def environment_record(device: str, preset: str | None, amp: str | None = None) 
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=pathlib.Path(__file__).parent, timeout=10
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
+    commit, dirty = git_state()
     from sb3_mwm.common.precision import cpu_model, device_name, native_bf16
 
     device_type = device.split(":")[0]
@@ -109,9 +104,29 @@ def environment_record(device: str, preset: str | None, amp: str | None = None) 
         "cpu_model": cpu_model(),
         "native_bf16": native_bf16(device_type),
         "amp": amp,
-        "git_commit": commit or None,
+        "git_commit": commit,
+        "git_dirty": dirty,
         "preset": preset,
     }
+
+
+def git_state() -> tuple[str | None, bool | None]:
+    """(commit, whether tracked files have uncommitted changes) of the checkout this package runs from;
+    ``(None, None)`` outside a git checkout (an installed wheel)."""
+    here = pathlib.Path(__file__).parent
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", *args], capture_output=True, text=True, cwd=here, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return done.stdout if done.returncode == 0 else None
+
+    commit = (git("rev-parse", "HEAD") or "").strip() or None
+    if commit is None:
+        return None, None
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return commit, None if status is None else bool(status.strip())
 
 
 def command_line(script: str, argv: list[str] | None) -> str:
@@ -119,6 +134,35 @@ def command_line(script: str, argv: list[str] | None) -> str:
     import sys
 
     return " ".join(["python", script, *(sys.argv[1:] if argv is None else argv)])
+
+
+# --- the evaluation protocol ---
+EVAL_PROTOCOLS = {"authors": True, "mode": False}
+"""Evaluation protocols by name -> whether the RSSM posterior is sampled (the actor takes its mode in both):
+``"authors"`` is the authors' evaluation (``eval_state_mean: False``); ``"mode"`` is SB3's repeatable
+``predict(deterministic=True)``."""
+EVAL_SEED_BASE = 1_000_000
+EVAL_SEED_STRIDE = 100_000
+"""Evaluation episode seeds of run seed ``s`` lie in ``[BASE + s * STRIDE, BASE + (s + 1) * STRIDE)``."""
+
+
+def eval_episode_seeds(run_seed: int, point: int, episodes: int) -> list[int]:
+    """Reset seeds of the evaluation episodes at evaluation point ``point`` (0, 1, ...) of a run.
+
+    They depend on the run's seed and the point only, never on the method: MWM and DreamerV2 at the same
+    (seed, point) are evaluated on the same episodes (paired), two seeds never share one, and no episode
+    repeats between the points of a run.
+    """
+    if run_seed < 0 or (point + 1) * episodes > EVAL_SEED_STRIDE:
+        raise ValueError(f"no evaluation seeds for run seed {run_seed}, point {point}, {episodes} episodes")
+    first = EVAL_SEED_BASE + run_seed * EVAL_SEED_STRIDE + point * episodes
+    return list(range(first, first + episodes))
+
+
+def train_env_seed(run_seed: int, point: int) -> int:
+    """Seed of the training env's reset after evaluation point ``point``: training goes on with a goal
+    sequence of the run's own (an evaluation reseeds the env it runs on, which is the training env)."""
+    return int(np.random.SeedSequence([run_seed, point, 0x7EA1]).generate_state(1)[0] % 2**31)
 
 
 # --- one resumable run ---
@@ -155,6 +199,8 @@ class RunSpec:
     """Method name in records and plots (default: ``algo``), e.g. an ablation variant."""
     command: str | None = None
     """The command line that started the run, kept in its result (a resumed run keeps the first)."""
+    eval_protocol: str = "authors"
+    """A key of :data:`EVAL_PROTOCOLS`: ``"authors"`` samples the posterior, ``"mode"`` takes its mode."""
 
     @property
     def method(self) -> str:
@@ -212,6 +258,12 @@ def add_run_arguments(parser, *, preset: str, out: str, eval_episodes: int = 10)
     parser.add_argument("--ray-address", default=None)
     parser.add_argument("--eval-every", type=int, default=20_000, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=eval_episodes)
+    parser.add_argument(
+        "--eval-protocol",
+        choices=sorted(EVAL_PROTOCOLS),
+        default="authors",
+        help="authors: the RSSM posterior sampled, the actor's mode (the paper's); mode: both modes",
+    )
     parser.add_argument("--config", "-c", action="append", default=[], metavar="KEY=VALUE", help="any MWMConfig field")
     parser.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
 
@@ -241,6 +293,7 @@ def metaworld_run_fields(args) -> dict:
         "eval_every": args.eval_every,
         "first_eval": args.first_eval,
         "eval_episodes": args.eval_episodes,
+        "eval_protocol": args.eval_protocol,
         "fast_render": args.fast_render,
         "overrides": parse_overrides(args.config),
         "env_kwargs": parse_overrides(args.env_kwarg),
@@ -259,11 +312,36 @@ def read_result(spec: RunSpec) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _evaluate(model, env, episodes: int, seed: int) -> tuple[float, float]:
+def _evaluate(model, env, seeds: list[int], protocol: str) -> tuple[float, float]:
     from sb3_mwm.common.visuals import rollout
 
-    results = rollout(model, env, episodes=episodes, deterministic=True, seed=seed)
+    results = rollout(
+        model,
+        env,
+        episodes=len(seeds),
+        deterministic=True,
+        seed=seeds[0],
+        episode_seeds=seeds,
+        sample_posterior=EVAL_PROTOCOLS[protocol],
+    )
     return float(np.mean([r["success"] for r in results])), float(np.mean([r["return"] for r in results]))
+
+
+def _segment_record(model) -> dict:
+    """Where and on what code one (resumed) segment of a run ran."""
+    commit, dirty = git_state()
+    from sb3_mwm.common.precision import cpu_model, device_name
+
+    return {
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "policy_steps": int(model.num_timesteps),
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "device_name": device_name(str(model.device)),
+        "cpu_model": cpu_model(),
+        "amp": model.policy.amp,
+        "torch": importlib.metadata.version("torch"),
+    }
 
 
 def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
@@ -275,6 +353,9 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     import torch
 
     from sb3_mwm import MWM, DreamerV2  # registers the envs too
+
+    if spec.eval_protocol not in EVAL_PROTOCOLS:
+        raise ValueError(f"eval_protocol must be one of {sorted(EVAL_PROTOCOLS)}, got {spec.eval_protocol!r}")
 
     if spec.threads:
         torch.set_num_threads(spec.threads)
@@ -290,6 +371,8 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     if checkpoint.exists() and (replay / "meta.json").exists() and result is not None:
         model = algorithm.load(checkpoint, env=env, device=spec.device)
         model.load_replay_buffer(replay)
+        if result.get("train_env_seeds"):  # a fresh env: the goal sequence the checkpoint's segment went on with
+            model.env.seed(result["train_env_seeds"][-1])
     else:
         # A replay sized to the run's budget, not the default 2M steps (a 50K-env-step run needs 25K).
         overrides = {"buffer_size": spec.eval_points()[-1] + 1000, **spec.overrides}
@@ -305,7 +388,19 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             "budget": spec.budget,
             "command": spec.command,
             **environment_record(str(model.device), model.config.preset, model.policy.amp),
+            "config": json.loads(json.dumps(dataclasses.asdict(model.config))),  # every field, resolved
+            "evaluation": {
+                "protocol": spec.eval_protocol,
+                "posterior": "sampled" if EVAL_PROTOCOLS[spec.eval_protocol] else "mode",
+                "actor": "mode",
+                "episodes": spec.eval_episodes,
+                "env": "the training env, reset with each episode's seed; training then goes on from train_env_seeds",
+                "episode_seeds": [],
+            },
+            "train_env_seeds": [],
+            "segments": [],
         }
+    result.setdefault("segments", []).append(_segment_record(model))
     # Training metrics as CSV, one file per resumed segment (SB3's CSV writer truncates an existing file).
     from stable_baselines3.common.logger import configure
 
@@ -320,8 +415,15 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             continue
         if model.num_timesteps < point:
             model.learn(point - model.num_timesteps, reset_num_timesteps=model.num_timesteps == 0)
-        success, episode_return = _evaluate(model, eval_env, spec.eval_episodes, seed=10_000 + len(result["steps"]))
-        model._last_obs = None  # the env was used for evaluation: reset it before training goes on
+        index = len(result["steps"])
+        seeds = eval_episode_seeds(spec.seed, index, spec.eval_episodes)
+        success, episode_return = _evaluate(model, eval_env, seeds, spec.eval_protocol)
+        # The env was used for evaluation: training goes on from a reset with a seed of this run's own.
+        next_seed = train_env_seed(spec.seed, index)
+        model.env.seed(next_seed)
+        model._last_obs = None
+        result["evaluation"]["episode_seeds"].append(seeds)
+        result["train_env_seeds"].append(next_seed)
         result["steps"].append(int(model.num_timesteps * spec.action_repeat))
         result["success_rates"].append(success)
         result["returns"].append(episode_return)
@@ -509,6 +611,8 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
         "| " + " | ".join([str(r[0])] + ["—" if np.isnan(v) else f"{v:.3f}" for v in r[1:]]) + " |" for r in table_rows
     ]
     lines += ["", *points_table(results, reference if metric == "success_rates" else [], metric)]
+    if metric == "success_rates":
+        lines += ["", *write_aggregate(results, out, reference).splitlines()]
     markdown = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(markdown)
     plot_curves(results, reference if metric == "success_rates" else [], out / "curves.png", metric)
@@ -644,3 +748,199 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     figure.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(figure)
     return labels
+
+
+# --- aggregates with confidence intervals (Agarwal et al. 2021, rliable) ---
+AGGREGATE_REPS = 50_000
+"""Bootstrap resamples of the aggregate CIs (rliable's default)."""
+
+
+def score_matrices(results: list[dict], metric: str = "success_rates") -> tuple[list[str], dict[int, dict]]:
+    """The (runs, tasks) score matrices rliable takes, one per method at each evaluation step.
+
+    Only what every method has enters: the tasks that all methods ran, the steps every one of those runs
+    reached, and, per task, the seeds that every method ran (row i is the same seed for every method, so
+    the methods meet paired evaluation episodes). Returns (tasks, {step: {method: (runs, tasks) array}}).
+    """
+    by_method: dict[str, dict[str, dict[int, dict[int, float]]]] = defaultdict(lambda: defaultdict(dict))
+    for record in results:
+        if record.get(metric):
+            by_method[record["method"]][record["task"]][record["seed"]] = dict(zip(record["steps"], record[metric]))
+    methods = sorted(by_method)
+    if not methods:
+        return [], {}
+    tasks = sorted(set.intersection(*(set(by_method[m]) for m in methods)))
+    seeds = {t: sorted(set.intersection(*(set(by_method[m][t]) for m in methods))) for t in tasks}
+    tasks = [t for t in tasks if seeds[t]]
+    if not tasks:
+        return [], {}
+    runs = min(len(seeds[t]) for t in tasks)  # rliable wants as many runs in every task
+    rows = [(t, seeds[t][:runs]) for t in tasks]
+    curves = [by_method[m][t][s] for m in methods for t, kept in rows for s in kept]
+    steps = sorted(set.intersection(*(set(curve) for curve in curves)))
+    matrices = {
+        step: {
+            m: np.array([[by_method[m][t][kept[i]][step] for t, kept in rows] for i in range(runs)]) for m in methods
+        }
+        for step in steps
+    }
+    return tasks, matrices
+
+
+def iqm(scores: np.ndarray, axis=None) -> np.ndarray:
+    """Interquartile mean: the mean of the middle 50 % of the scores (rliable's ``aggregate_iqm``, i.e.
+    ``scipy.stats.trim_mean(scores, 0.25)``) over the last two axes flattened, or all with ``axis=None``."""
+    flat = np.sort(scores.reshape(-1) if axis is None else scores.reshape(*scores.shape[:-2], -1), axis=-1)
+    cut = int(0.25 * flat.shape[-1])
+    return flat[..., cut : flat.shape[-1] - cut].mean(-1)
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) + P(X = Y) / 2 per task, averaged over tasks, for (..., runs, tasks) score arrays
+    (rliable's ``probability_of_improvement``: the Mann-Whitney U statistic over all pairs of runs)."""
+    greater = (x[..., :, None, :] > y[..., None, :, :]).mean((-3, -2))
+    equal = (x[..., :, None, :] == y[..., None, :, :]).mean((-3, -2))
+    return (greater + 0.5 * equal).mean(-1)
+
+
+def stratified_resamples(scores: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """``reps`` stratified bootstrap resamples of a (runs, tasks) matrix: runs drawn with replacement
+    within each task (rliable's ``StratifiedBootstrap``) -> (reps, runs, tasks)."""
+    runs, tasks = scores.shape
+    index = rng.integers(0, runs, size=(reps, runs, tasks))
+    return scores[index, np.arange(tasks)]
+
+
+def _percentile_ci(samples: np.ndarray) -> list[float]:
+    low, high = np.percentile(samples, [2.5, 97.5])
+    return [float(low), float(high)]
+
+
+def aggregate(results: list[dict], metric: str = "success_rates", reps: int = AGGREGATE_REPS, seed: int = 0) -> dict:
+    """Mean and IQM over all (task, seed) runs of each method at each evaluation step, and the probability
+    of improvement of each method over each other, with 95 % stratified bootstrap percentile CIs (the
+    estimators of rliable, Agarwal et al. 2021, and the paper's Figure 11; vectorised here, since rliable's
+    own loop takes minutes per point). Over the tasks, steps and seeds every method has
+    (:func:`score_matrices`); the two methods of a P(improvement) are resampled independently."""
+    tasks, matrices = score_matrices(results, metric)
+    out: dict = {"tasks": tasks, "steps": sorted(matrices), "reps": reps, "methods": {}, "improvement": {}}
+    if not matrices:
+        return out
+    methods = sorted(next(iter(matrices.values())))
+    out["runs_per_task"] = int(next(iter(matrices.values()))[methods[0]].shape[0])
+    pairs = [(a, b) for a in methods for b in methods if a != b]
+    for m in methods:
+        out["methods"][m] = {"mean": [], "mean_ci": [], "iqm": [], "iqm_ci": []}
+    for a, b in pairs:
+        out["improvement"][f"{a} > {b}"] = {"value": [], "ci": []}
+    for step in out["steps"]:
+        scores = matrices[step]
+        rng = np.random.default_rng(seed)
+        resampled = {m: stratified_resamples(scores[m], reps, rng) for m in methods}
+        for m in methods:
+            row = out["methods"][m]
+            row["mean"].append(float(scores[m].mean()))
+            row["mean_ci"].append(_percentile_ci(resampled[m].mean((-2, -1))))
+            row["iqm"].append(float(iqm(scores[m])))
+            row["iqm_ci"].append(_percentile_ci(iqm(resampled[m], axis=-1)))
+        for a, b in pairs:
+            row = out["improvement"][f"{a} > {b}"]
+            row["value"].append(float(probability_of_improvement(scores[a], scores[b])))
+            row["ci"].append(_percentile_ci(probability_of_improvement(resampled[a], resampled[b])))
+    return out
+
+
+def paper_aggregate(reference: list[dict], tasks: list[str], steps: list[int], **kwargs) -> dict:
+    """:func:`aggregate` of the authors' curves on ``tasks`` at those of ``steps`` the paper evaluates."""
+    records = [r for r in reference if r["task"] in tasks]
+    keep = set(steps)
+    cut = [
+        {
+            **r,
+            "steps": [s for s in r["steps"] if s in keep],
+            "success_rates": [v for s, v in zip(r["steps"], r["success_rates"]) if s in keep],
+        }
+        for r in records
+    ]
+    return aggregate([r for r in cut if r["steps"]], **kwargs)
+
+
+def _ci_cell(value: float, interval: list[float]) -> str:
+    return f"{value:.2f} [{interval[0]:.2f}, {interval[1]:.2f}]"
+
+
+def aggregate_table(ours: dict, paper: dict | None = None) -> list[str]:
+    """Markdown lines: IQM, mean and P(improvement) with 95 % CIs at each step, ours and the paper's."""
+    if not ours.get("steps"):
+        return ["No aggregate yet: no step that every method's runs reached on shared tasks and seeds."]
+    lines = [
+        f"Aggregates over {len(ours['tasks'])} task(s) × {ours['runs_per_task']} seed(s) per method "
+        f"({', '.join(key_task(t) if t.startswith('metaworld_') else t for t in ours['tasks'])}): "
+        f"point estimate [95 % stratified bootstrap CI, {ours['reps']:,} resamples] (rliable).",
+        "",
+        "| env steps | source | "
+        + " | ".join(
+            [f"IQM {m}" for m in ours["methods"]]
+            + [f"mean {m}" for m in ours["methods"]]
+            + [f"P({k})" for k in ours["improvement"]]
+        )
+        + " |",
+        "|" + "---|" * (2 + 2 * len(ours["methods"]) + len(ours["improvement"])),
+    ]
+    for label, agg in (("ours", ours), ("paper", paper)):
+        if not agg or not agg.get("steps"):
+            continue
+        for i, step in enumerate(agg["steps"]):
+            cells = [_budget_label(step), label]
+            for name in ("iqm", "mean"):
+                for m in ours["methods"]:
+                    row = agg["methods"].get(m)
+                    cells.append(_ci_cell(row[name][i], row[f"{name}_ci"][i]) if row else "—")
+            for key in ours["improvement"]:
+                row = agg["improvement"].get(key)
+                cells.append(_ci_cell(row["value"][i], row["ci"][i]) if row else "—")
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def plot_aggregate(ours: dict, paper: dict | None, path) -> None:
+    """IQM curves of each method with their 95 % CI bands, ours solid and the paper's dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"mwm": "tab:green", "dreamerv2": "tab:red"}
+    spare = itertools.cycle(["tab:purple", "tab:brown", "tab:pink", "tab:olive"])
+    figure, ax = plt.subplots(figsize=(4.6, 3.2))
+    for label, agg, style in (("ours", ours, "-"), ("paper", paper, "--")):
+        if not agg or not agg.get("steps"):
+            continue
+        steps = np.asarray(agg["steps"]) / 1e3
+        for m, row in agg["methods"].items():
+            colour = colours.get(m) or colours.setdefault(m, next(spare))
+            ax.plot(steps, row["iqm"], style, color=colour, label=f"{label} {m}", marker="o", markersize=3)
+            ci = np.asarray(row["iqm_ci"])
+            ax.fill_between(steps, ci[:, 0], ci[:, 1], color=colour, alpha=0.12 if label == "ours" else 0.06)
+    ax.set_xlabel("env steps (K)")
+    ax.set_ylabel("IQM success rate")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend(fontsize=7)
+    ax.set_title(f"{len(ours.get('tasks', []))} tasks, 95 % stratified bootstrap CIs", fontsize=9)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def write_aggregate(results: list[dict], out, reference: list[dict] | None = None, reps: int = AGGREGATE_REPS) -> str:
+    """aggregate.json, aggregate.md and aggregate.png for Meta-World success rates; returns the Markdown."""
+    out = pathlib.Path(out)
+    ours = aggregate(results, reps=reps)
+    reference = load_reference() if reference is None else reference
+    paper = paper_aggregate(reference, ours["tasks"], ours["steps"], reps=reps) if ours["steps"] else None
+    markdown = "\n".join(aggregate_table(ours, paper)) + "\n"
+    _write_json(out / "aggregate.json", {"ours": ours, "paper": paper})
+    (out / "aggregate.md").write_text(markdown)
+    if ours["steps"]:
+        plot_aggregate(ours, paper, out / "aggregate.png")
+    return markdown

@@ -60,8 +60,15 @@ def test_construction_forms_and_presets():
         MWM("MetaWorldReach-v2", preset="tiny", mask_ration=0.5)
     dreamer = DreamerV2("MetaWorldReach-v2", preset="tiny")
     assert isinstance(dreamer.policy, DreamerV2Policy) and not hasattr(dreamer.policy, "autoencoder")
-    # DreamerV2's own KL and prior settings over the preset; the user's overrides win.
-    assert dreamer.config.img_in_activation and dreamer.config.free_bits == 1.0
+    # DreamerV2's own settings over the preset (tiny keeps its raised learning rates); the user's overrides win.
+    config = dreamer.config
+    assert config.img_in_activation and config.free_bits == 0.0 and config.reward_dist == "gaussian"
+    assert config.reward_norm_momentum is None and config.actor_std_form == "dreamerv2"
+    assert config.pretrain_updates == 100 and config.actor_lr == config.critic_lr == 3e-4
+    paper = DreamerV2("MetaWorldReach-v2", _init_setup_model=False).config
+    assert paper.actor_lr == paper.critic_lr == 8e-5 and paper.cnn_depth == 48
+    small = DreamerV2("MetaWorldReach-v2", preset="small", _init_setup_model=False).config
+    assert small.cnn_depth == 24 and small.actor_lr == 8e-5  # half the paper's depth, as MWM's widths halve
     assert (
         not dreamer.config.free_bits_per_element
         and not MWM("MetaWorldReach-v2", preset="tiny").config.img_in_activation
@@ -155,21 +162,26 @@ def test_predict_carries_the_rssm_state_and_evaluate_policy_works(algo):
 
 
 @algos
-def test_deterministic_predict_samples_the_posterior_unless_eval_state_mean(algo):
+def test_deterministic_predict_repeats_and_the_authors_protocol_samples_the_posterior(algo):
     obs, _ = PixelPointMass(episode_length=20).reset(seed=0)
-    sampled = fast_model(algo)  # untrained: a near-uniform posterior, so two samples differ
-    stochs = [sampled.predict(obs, deterministic=True)[1][1] for _ in range(3)]
+    model = fast_model(algo)  # untrained: a near-uniform posterior, so two samples differ
+    # SB3's contract: deterministic=True repeats, with no seeding (the posterior's mode, the actor's mode).
+    runs = [model.predict(obs, deterministic=True) for _ in range(3)]
+    assert all(np.array_equal(runs[0][0], a) and np.array_equal(runs[0][1][1], s[1]) for a, s in runs[1:])
+    # The authors' protocol by name: the posterior sampled (repeats only with torch seeded).
+    stochs = [model.predict(obs, deterministic=True, sample_posterior=True)[1][1] for _ in range(3)]
     assert not all(np.array_equal(stochs[0], other) for other in stochs[1:])
     torch.manual_seed(5)
-    first = sampled.predict(obs, deterministic=True)
+    first = model.predict(obs, deterministic=True, sample_posterior=True)
     torch.manual_seed(5)
-    again = sampled.predict(obs, deterministic=True)
+    again = model.predict(obs, deterministic=True, sample_posterior=True)
     assert np.array_equal(first[0], again[0]) and np.array_equal(first[1][1], again[1][1])
-    mean = fast_model(algo, eval_state_mean=True)
-    stochs = [mean.predict(obs, deterministic=True)[1][1] for _ in range(3)]
-    assert all(np.array_equal(stochs[0], other) for other in stochs[1:])
+    # A model configured with the authors' eval_state_mean=False samples by default.
+    authors = fast_model(algo, eval_state_mean=False)
+    stochs = [authors.predict(obs, deterministic=True)[1][1] for _ in range(3)]
+    assert not all(np.array_equal(stochs[0], other) for other in stochs[1:])
     # Exploration samples the posterior either way.
-    explore = [mean.predict(obs, deterministic=False)[1][1] for _ in range(3)]
+    explore = [model.predict(obs, deterministic=False)[1][1] for _ in range(3)]
     assert not all(np.array_equal(explore[0], other) for other in explore[1:])
 
 

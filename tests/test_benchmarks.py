@@ -503,3 +503,153 @@ def test_gpu_check_step_past_its_time_is_killed_with_its_helpers(gpu_check, tmp_
     assert result["status"] == "timed out after 1 s" and "up" in result["output_tail"] and result["seconds"] < 10
     time.sleep(3)
     assert not marker.exists()  # the helper went with the step
+
+
+def _protocol_spec(tmp_path, algo: str, seed: int) -> RunSpec:
+    return RunSpec(
+        env_id="MetaWorldReach-v2",
+        task="metaworld_reach",
+        seed=seed,
+        algo=algo,
+        preset="tiny",
+        out=str(tmp_path),
+        budget=500,
+        first_eval=300,
+        eval_every=200,
+        eval_episodes=2,
+        checkpoint_every=1,
+        fast_render=True,
+        env_kwargs={"episode_length": 50},
+        overrides={
+            "learning_starts": 100,
+            "ae_init_updates": 3,
+            "pretrain_updates": 2,
+            "batch_length": 8,
+            "batch_size": 4,
+        },
+    )
+
+
+def test_runs_have_their_own_goal_sequences_and_methods_are_evaluated_on_paired_episodes(tmp_path, monkeypatch):
+    import dataclasses
+
+    import numpy as np
+
+    from sb3_mwm.benchmarking import eval_episode_seeds, train_env_seed
+    from sb3_mwm.common.config import MWMConfig
+    from sb3_mwm.envs.metaworld import MetaWorldEnv
+
+    resets: list[tuple[object, bytes]] = []  # (seed passed to reset, first frame) of every reset, in order
+    reset = MetaWorldEnv.reset
+
+    def recording_reset(self, *, seed=None, options=None):
+        obs, info = reset(self, seed=seed, options=options)
+        resets.append((seed, obs.tobytes()))
+        return obs, info
+
+    monkeypatch.setattr(MetaWorldEnv, "reset", recording_reset)
+    logs, results = {}, {}
+    for algo, seed in (("mwm", 0), ("dreamerv2", 0), ("mwm", 1)):
+        resets.clear()
+        spec = _protocol_spec(tmp_path, algo, seed)
+        if seed == 1:  # stopped after its first point and resumed: the same protocol, a segment each
+            first = run_one(spec, max_points=1)
+            assert len(first["segments"]) == 1 and first["segments"][0]["policy_steps"] == 0
+        results[algo, seed] = run_one(spec)
+        logs[algo, seed] = list(resets)
+    resumed = results["mwm", 1]
+    assert [segment["policy_steps"] for segment in resumed["segments"]] == [0, 150]
+    for key, result in results.items():
+        seeds = [eval_episode_seeds(key[1], i, 2) for i in range(2)]
+        assert result["evaluation"]["episode_seeds"] == seeds and result["evaluation"]["protocol"] == "authors"
+        assert result["train_env_seeds"] == [train_env_seed(key[1], i) for i in range(2)]
+        # Every evaluation episode was reset with its seed, and training went on from the run's own seed.
+        seeded = [s for s, _ in logs[key] if s is not None]
+        assert seeds[0][0] in seeded and seeds[1][1] in seeded and result["train_env_seeds"][0] in seeded
+    # Paired: both methods met the same evaluation episodes (same seeds, same first frames) at the same point.
+    frames = {key: {s: f for s, f in log if s is not None} for key, log in logs.items()}
+    for s in eval_episode_seeds(0, 0, 2) + eval_episode_seeds(0, 1, 2):
+        assert frames["mwm", 0][s] == frames["dreamerv2", 0][s]
+    # Two seeds share no evaluation episode, and after an evaluation their training goal sequences differ.
+    assert not set(sum(results["mwm", 0]["evaluation"]["episode_seeds"], [])) & set(
+        sum(results["mwm", 1]["evaluation"]["episode_seeds"], [])
+    )
+
+    def after_first_eval(key):  # first frames of the training episodes that follow the first evaluation
+        log = logs[key]
+        start = [s for s, _ in log].index(results[key]["train_env_seeds"][0])
+        return [f for _, f in log[start : start + 3]]
+
+    assert results["mwm", 0]["train_env_seeds"][0] != results["mwm", 1]["train_env_seeds"][0]
+    assert after_first_eval(("mwm", 0))[0] != after_first_eval(("mwm", 1))[0]
+    # The record names every resolved config field, the code and machine of each segment.
+    record = results["dreamerv2", 0]
+    assert set(record["config"]) == {f.name for f in dataclasses.fields(MWMConfig)}
+    assert record["config"]["pretrain_updates"] == 2 and record["config"]["reward_dist"] == "gaussian"
+    assert record["config"]["batch_size"] == 4 and np.isclose(record["config"]["actor_lr"], 3e-4)
+    assert len(record["segments"]) == 1 and {"git_commit", "git_dirty", "cpu_model", "amp", "policy_steps"} <= set(
+        record["segments"][0]
+    )
+    assert "git_dirty" in record
+
+
+def _records(values: dict[tuple[str, str, int], list[float]], steps=(10_000, 30_000, 50_000)) -> list[dict]:
+    return [
+        {"method": m, "task": t, "seed": s, "steps": list(steps), "success_rates": list(v)}
+        for (m, t, s), v in values.items()
+    ]
+
+
+def test_aggregate_gives_rliables_estimators_with_stratified_bootstrap_cis():
+    import numpy as np
+
+    from sb3_mwm.benchmarking import aggregate, iqm, probability_of_improvement, stratified_resamples
+
+    rng = np.random.default_rng(0)
+    x, y = rng.random((5, 4)), rng.random((5, 4))
+    # rliable's estimators, written out: scipy's 25 % trimmed mean and the per-task Mann-Whitney U / (n m).
+    from scipy.stats import mannwhitneyu, trim_mean
+
+    assert np.isclose(iqm(x), trim_mean(x.reshape(-1), 0.25))
+    u = [mannwhitneyu(x[:, t], y[:, t]).statistic / 25 for t in range(4)]
+    assert np.isclose(probability_of_improvement(x, y), np.mean(u))
+    # Stratified: every resampled run of task t is one of task t's runs.
+    resampled = stratified_resamples(x, 200, rng)
+    assert resampled.shape == (200, 5, 4) and all(np.isin(resampled[:, :, t], x[:, t]).all() for t in range(4))
+    # A method ahead on every (task, seed) run: P(improvement) 1 with a CI of [1, 1]; equal runs: 0.5.
+    values = {}
+    for t in ("a", "b", "c"):
+        for s in (0, 1, 2):
+            values["mwm", t, s] = [0.1 * s, 0.8, 0.9]
+            values["dreamerv2", t, s] = [0.1 * s, 0.1, 0.2]
+    values["dreamerv2", "d", 0] = [1.0, 1.0, 1.0]  # a task only one method ran is left out
+    out = aggregate(_records(values), reps=2000)
+    assert out["tasks"] == ["a", "b", "c"]
+    assert out["steps"] == [10_000, 30_000, 50_000] and out["runs_per_task"] == 3
+    assert out["improvement"]["mwm > dreamerv2"]["value"] == [0.5, 1.0, 1.0]
+    assert out["improvement"]["mwm > dreamerv2"]["ci"][1] == [1.0, 1.0]
+    assert np.isclose(out["methods"]["mwm"]["iqm"][1], 0.8) and out["methods"]["mwm"]["iqm_ci"][1] == [0.8, 0.8]
+    low, high = out["methods"]["mwm"]["mean_ci"][0]
+    assert low < out["methods"]["mwm"]["mean"][0] < high  # seeds differ at 10K: a CI of some width
+
+
+def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
+    import json
+
+    from sb3_mwm.benchmarking import score_matrices, write_aggregate
+
+    values = {("mwm", "metaworld_reach", s): [0.0, 0.5, 1.0] for s in (0, 1, 2)}
+    values.update({("dreamerv2", "metaworld_reach", s): [0.0, 0.2, 0.4] for s in (0, 2)})
+    records = _records(values)
+    records[0] = {**records[0], "steps": [10_000, 30_000], "success_rates": [0.0, 0.5]}  # mwm seed 0 still running
+    tasks, matrices = score_matrices(records)
+    assert tasks == ["metaworld_reach"] and sorted(matrices) == [10_000, 30_000]
+    assert matrices[30_000]["mwm"].tolist() == [[0.5], [0.5]] and matrices[30_000]["dreamerv2"].tolist() == [
+        [0.2],
+        [0.2],
+    ]
+    markdown = write_aggregate(records, tmp_path, reps=500)
+    assert "| 30K | ours |" in markdown and "| 30K | paper |" in markdown and "P(mwm > dreamerv2)" in markdown
+    saved = json.loads((tmp_path / "aggregate.json").read_text())
+    assert saved["ours"]["runs_per_task"] == 2 and saved["paper"]["runs_per_task"] == 5
+    assert (tmp_path / "aggregate.png").stat().st_size > 5_000

@@ -128,7 +128,8 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         if env is None and policy is not None and not (isinstance(policy, type) or policy in self.policy_aliases):
             policy, env = None, policy
         policy = policy if policy is not None else self.default_policy
-        config = get_config(preset or preset_for(env), **{**self.config_defaults, **config_overrides})
+        preset = preset or preset_for(env)
+        config = get_config(preset, **{**self.preset_defaults(preset), **config_overrides})
         # SB3's arguments keep their meaning; left out, they come from the preset.
         config = config.replace(
             buffer_size=config.buffer_size if buffer_size is None else buffer_size,
@@ -168,12 +169,18 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
             self.image_key = check_spaces(self.observation_space, self.action_space, image_key, type(self).__name__)
         self.n_model_updates = 0
         self.n_behavior_updates = 0
+        self.n_pretrain_updates = 0
         self._rssm_state = None
         self._episode_start_flags: np.ndarray | None = None
         if _init_setup_model:
             self._setup_model()
 
     # --- construction ---
+    @classmethod
+    def preset_defaults(cls, preset: str) -> dict[str, Any]:
+        """The algorithm's own settings over a preset's (``config_defaults``); explicit overrides win over both."""
+        return dict(cls.config_defaults)
+
     def _setup_model(self) -> None:
         if self.config.amp == "fp16" and self.device.type != "cuda":
             raise ValueError(f"amp='fp16' needs a CUDA device (this model is on {self.device}); on CPU use amp='bf16'.")
@@ -364,7 +371,22 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         return self._model_and_behavior_update(timings)
 
     def _before_training(self) -> None:
-        """Runs once before the first iteration (MWM: the AE initialisation phase)."""
+        """Runs before the first iteration: ``pretrain_updates`` world-model and actor-critic updates on the
+        random-exploration data (DreamerV2's ``pretrain``); MWM runs its AE initialisation first."""
+        remaining = self.config.pretrain_updates - self.n_pretrain_updates
+        if remaining <= 0:
+            return
+        if self.verbose:
+            print(f"Pretraining the world model and actor-critic with {remaining} updates")
+        timings: dict[str, float] = defaultdict(float)
+        last: dict[str, torch.Tensor] = {}
+        for i in range(remaining):
+            last = self._model_and_behavior_update(timings)
+            self.n_pretrain_updates += 1
+            if (i + 1) % 100 == 0 or i + 1 == remaining:
+                self.policy.check_finite()
+        for key, value in last.items():
+            self.logger.record(f"train/pretrain_{key}", float(value))
 
     def train(self, gradient_steps: int, batch_size: int) -> None:
         """``gradient_steps`` training iterations; every returned metric is logged under ``train/``."""
@@ -409,6 +431,6 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
             self.logger.record(f"train/time_{name}_ms", total / max(iterations, 1))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False, sample_posterior=None):
         """Actions (and the next RSSM state) for observations; see ``DreamerPolicy.predict``."""
-        return self.policy.predict(observation, state, episode_start, deterministic)
+        return self.policy.predict(observation, state, episode_start, deterministic, sample_posterior)

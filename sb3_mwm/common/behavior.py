@@ -33,16 +33,21 @@ def lambda_return(
 
 
 class Actor(nn.Module):
-    """MLP policy with a truncated normal on [-1, 1]: mean tanh(out), std in [min_std, max_std]."""
+    """MLP policy with a truncated normal on [-1, 1]: mean tanh(out), std in [min_std, max_std] (MWM) or
+    (min_std, min_std + 2) (DreamerV2's form, ``config.actor_std_form``)."""
 
     def __init__(self, feature: int, action_dim: int, config: MWMConfig):
         super().__init__()
         self.net = MLP(feature, 2 * action_dim, config.units, config.mlp_layers)
         self.min_std, self.max_std = config.actor_min_std, config.actor_max_std
+        self.dreamerv2_std = config.actor_std_form == "dreamerv2"
 
     def forward(self, feature: torch.Tensor) -> TruncatedNormal:
         mean, std = self.net(feature).chunk(2, -1)
-        std = (self.max_std - self.min_std) * torch.sigmoid(std) + self.min_std
+        if self.dreamerv2_std:
+            std = 2.0 * torch.sigmoid(std / 2.0) + self.min_std
+        else:
+            std = (self.max_std - self.min_std) * torch.sigmoid(std) + self.min_std
         return TruncatedNormal(torch.tanh(mean), std, -1.0, 1.0)
 
 

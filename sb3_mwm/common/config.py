@@ -71,6 +71,12 @@ class MWMConfig:
     free_bits: float = 0.01
     free_bits_per_element: bool = True
     """MWM clips each (batch, time) KL at ``free_bits``; DreamerV2 clips the batch mean."""
+    reward_dist: str = "symlog"
+    """Reward head: ``"symlog"`` (MWM: MSE to symlog rewards, predictions through symexp) or ``"gaussian"``
+    (DreamerV2: a unit-variance Gaussian on raw rewards, i.e. half the squared error)."""
+    pretrain_updates: int = 0
+    """World-model and actor-critic updates right after random exploration (DreamerV2 / APV ``pretrain``:
+    100; MWM spends its start on ``ae_init_updates`` instead)."""
     model_lr: float = 3e-4
     model_weight_decay: float = 1e-6
     """Applied to weight matrices only (the authors' ``kernel`` pattern)."""
@@ -89,11 +95,15 @@ class MWMConfig:
     actor_entropy: float = 1e-4
     actor_min_std: float = 0.1
     actor_max_std: float = 1.0
+    actor_std_form: str = "mwm"
+    """The actor's std from its raw output x: ``"mwm"`` (max - min) sigmoid(x) + min (the authors' MWM code);
+    ``"dreamerv2"`` 2 sigmoid(x / 2) + min, in (min, min + 2) (danijar/dreamerv2's ``trunc_normal``; max unused)."""
     target_update_every: int = 100
-    eval_state_mean: bool = False
-    """``predict(deterministic=True)`` takes the actor's mode; with ``False`` (the authors' evaluation, their
-    ``eval_state_mean``) it samples the RSSM posterior, as training does; ``True`` takes the posterior's mode
-    too, so that deterministic actions repeat exactly without seeding torch."""
+    eval_state_mean: bool = True
+    """``predict(deterministic=True)`` takes the actor's mode and, with ``True``, the RSSM posterior's mode, so
+    that deterministic actions repeat exactly (SB3's contract). ``False`` is the authors' evaluation (their
+    ``eval_state_mean: False``): the posterior sampled, as in training; the benchmark runner evaluates that
+    way whatever this is (``predict(..., sample_posterior=True)``)."""
     reward_norm_momentum: float | None = 0.99
     """Imagined rewards divided by a running mean of their magnitude; ``None`` turns it off (DMC)."""
 
@@ -126,7 +136,13 @@ class MWMConfig:
     preset: str = field(default="metaworld")
 
     def __post_init__(self):
-        choices = {"mask_type": ("conv", "pixel"), "wm_input": ("all", "cls"), "dreamer_encoder": ("cnn", "vit")}
+        choices = {
+            "mask_type": ("conv", "pixel"),
+            "wm_input": ("all", "cls"),
+            "dreamer_encoder": ("cnn", "vit"),
+            "reward_dist": ("symlog", "gaussian"),
+            "actor_std_form": ("mwm", "dreamerv2"),
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -184,7 +200,8 @@ PRESETS: dict[str, dict] = {
         "batch_length": 32,
         # 250K policy steps: the paper's smallest Meta-World budget (500K env steps), 3 GiB of frames.
         "buffer_size": 250_000,
-        "cnn_depth": 16,
+        # Half the paper's 48, as MWM's stem and ViT widths halve: both agents shrunk alike (SPEC §9).
+        "cnn_depth": 24,
         "amp": "auto",
     },
     # Small widths and depths for tests and CPU demos; the paper's structure is unchanged.

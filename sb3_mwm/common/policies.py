@@ -205,21 +205,36 @@ class DreamerPolicy(BasePolicy):
 
     @torch.no_grad()
     def act(
-        self, frames: torch.Tensor, state: RecurrentState, is_first: np.ndarray, deterministic: bool
+        self,
+        frames: torch.Tensor,
+        state: RecurrentState,
+        is_first: np.ndarray,
+        deterministic: bool,
+        sample_posterior: bool | None = None,
     ) -> tuple[np.ndarray, RecurrentState]:
-        """One filtering step and an action in [-1, 1] for (n, C, H, W) uint8 frames."""
+        """One filtering step and an action in [-1, 1] for (n, C, H, W) uint8 frames.
+
+        ``sample_posterior`` (deterministic actions only; ``None``: ``not config.eval_state_mean``) samples
+        the RSSM posterior, as the authors' evaluation does, instead of taking its mode.
+        """
         deter, stoch, prev_action = (torch.as_tensor(x, device=self.device) for x in state)
         first = torch.as_tensor(np.asarray(is_first, np.float32), device=self.device)
         embed = self.embed_frames(frames[:, None])[:, 0]  # (n, E)
         rssm = self.world_model.rssm
-        # Training samples the posterior, and so does evaluation unless eval_state_mean (the authors' protocol;
-        # on window-close the posterior's mode scored lower than its samples, learning_cpu/README.md).
+        # Training samples the posterior. Deterministic actions take its mode by default, so that they repeat;
+        # the authors' evaluation samples it (sample_posterior=True, what the benchmark runner uses).
+        if not deterministic:
+            sample = True
+        elif sample_posterior is None:
+            sample = not self.config.eval_state_mean
+        else:
+            sample = bool(sample_posterior)
         post, _ = rssm.obs_step(
             {"deter": deter, "stoch": stoch, "logits": stoch.view(-1, rssm.stoch, rssm.classes)},
             prev_action,
             embed,
             first,
-            sample=not (deterministic and self.config.eval_state_mean),
+            sample=sample,
         )
         policy = self.actor_critic.actor(rssm.feature(post))
         action = policy.mode() if deterministic else policy.rsample()
@@ -246,13 +261,16 @@ class DreamerPolicy(BasePolicy):
         state: RecurrentState | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
+        sample_posterior: bool | None = None,
     ) -> tuple[np.ndarray, RecurrentState]:
         """Actions for observations, carrying the RSSM state like sb3-contrib's RecurrentPPO.
 
         ``state`` is ``(deter, stoch, prev_action)`` per env (``None`` starts fresh); envs whose
         ``episode_start`` is set restart from the zero state. ``deterministic=True`` takes the actor's mode
-        and, unless the config's ``eval_state_mean``, samples the posterior as the authors' evaluation does
-        (seed torch to repeat it exactly).
+        and the posterior's mode (with the config's default ``eval_state_mean=True``), so the same model,
+        observations, state and ``episode_start`` give the same actions in any process.
+        ``sample_posterior=True`` is the authors' evaluation protocol instead: the posterior sampled, the
+        actor's mode (seed torch to repeat it).
         """
         self.set_training_mode(False)
         frames, vectorized = self.frames_from_obs(observation)
@@ -262,7 +280,8 @@ class DreamerPolicy(BasePolicy):
             episode_start = np.ones(n_envs, bool)
         if episode_start is None:
             episode_start = np.zeros(n_envs, bool)
-        actions, state = self.act(frames, state, np.asarray(episode_start).reshape(n_envs), deterministic)
+        start = np.asarray(episode_start).reshape(n_envs)
+        actions, state = self.act(frames, state, start, deterministic, sample_posterior)
         actions = self.unscale_action(actions.reshape((-1, *self.action_space.shape)))
         actions = np.clip(actions, self.action_space.low, self.action_space.high)
         if not vectorized:

@@ -39,32 +39,49 @@ def to_uint8_hwc(image: torch.Tensor) -> np.ndarray:
     return np.moveaxis(array, -3, -1)
 
 
-def rollout(model, env: gym.Env, episodes: int = 1, deterministic: bool = True, seed: int | None = 0, render=False):
+def rollout(
+    model,
+    env: gym.Env,
+    episodes: int = 1,
+    deterministic: bool = True,
+    seed: int | None = 0,
+    render=False,
+    sample_posterior: bool | None = None,
+    episode_seeds: list[int] | None = None,
+):
     """Run ``episodes`` episodes with the model's recurrent ``predict``.
 
     Returns a list of dicts with ``observations`` (T+1, H, W, C) uint8, ``actions`` (T, A) in [-1, 1]
     (the policy's scale), ``return``, ``success`` and, with ``render``, ``frames`` from ``env.render()``.
-    With a ``seed``, episode ``k`` resets the env with ``seed + k`` and torch's generator starts from
-    ``seed`` (the posterior is sampled), so the rollout repeats exactly; the caller's generator state is
-    restored afterwards, so that a run's training draws are the same with or without evaluations.
+    With a ``seed``, episode ``k`` resets the env with ``seed + k`` (or ``episode_seeds[k]``) and torch's
+    generator starts from ``seed``, so the rollout repeats exactly even where the posterior is sampled
+    (``sample_posterior=True``, the authors' protocol); the caller's generator state is restored
+    afterwards, so that a run's training draws are the same with or without evaluations.
     """
+    if episode_seeds is not None:
+        if len(episode_seeds) != episodes:
+            raise ValueError(f"episode_seeds has {len(episode_seeds)} seeds for {episodes} episodes")
+        if seed is None:
+            raise ValueError("episode_seeds needs a seed for torch's generator too")
     device = getattr(model, "device", torch.device("cpu"))
     cuda = [torch.cuda.current_device() if device.index is None else device.index] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=cuda):
         if seed is not None:
             torch.manual_seed(seed)
-        return _rollout(model, env, episodes, deterministic, seed, render)
+        seeds = episode_seeds or [None if seed is None else seed + k for k in range(episodes)]
+        return _rollout(model, env, seeds, deterministic, render, sample_posterior)
 
 
-def _rollout(model, env: gym.Env, episodes: int, deterministic: bool, seed: int | None, render: bool) -> list[dict]:
+def _rollout(model, env: gym.Env, seeds: list, deterministic: bool, render: bool, sample_posterior) -> list[dict]:
     results = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=None if seed is None else seed + episode)
+    extra = {} if sample_posterior is None else {"sample_posterior": sample_posterior}  # any SB3 model otherwise
+    for episode_seed in seeds:
+        obs, _ = env.reset(seed=episode_seed)
         state, start = None, np.array([True])
         observations, actions, frames = [obs], [], [env.render()] if render else []
         total, success, done = 0.0, False, False
         while not done:
-            action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)
+            action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic, **extra)
             start = np.array([False])
             obs, reward, terminated, truncated, info = env.step(action)
             observations.append(obs)

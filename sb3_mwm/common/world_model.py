@@ -55,8 +55,9 @@ class WorldModel(nn.Module):
         self.discount_head = MLP(feature, 1, config.units, config.mlp_layers) if config.discount_head else None
 
     def reward(self, feature: torch.Tensor) -> torch.Tensor:
-        """Predicted reward (the symlog head's mode, symexp of its output): (...) from (..., F)."""
-        return symexp(self.reward_head(feature).squeeze(-1))
+        """Predicted reward (the head's mode: symexp of its output for the symlog head): (...) from (..., F)."""
+        out = self.reward_head(feature).squeeze(-1)
+        return out if self.config.reward_dist == "gaussian" else symexp(out)
 
     def discount(self, feature: torch.Tensor) -> torch.Tensor | None:
         """Probability that the episode continues, or ``None`` without a discount head."""
@@ -83,8 +84,11 @@ class WorldModel(nn.Module):
             post, prior, config.kl_balance, config.kl_scale, config.free_bits, config.free_bits_per_element
         )
         reconstruction = self.decoder.loss(feature, target).mean()
-        reward_pred = self.reward_head(feature).squeeze(-1)  # symlog space; the heads' outputs are fp32
-        reward_loss = F.mse_loss(reward_pred, symlog(reward))
+        reward_pred = self.reward_head(feature).squeeze(-1)  # the heads' outputs are fp32
+        if config.reward_dist == "gaussian":  # DreamerV2: -log N(r; pred, 1) up to a constant
+            reward_loss = 0.5 * F.mse_loss(reward_pred, reward)
+        else:  # MWM: squared error in symlog space
+            reward_loss = F.mse_loss(reward_pred, symlog(reward))
         loss = kl_loss + reconstruction + reward_loss
         metrics = {
             "model_loss": loss.detach(),

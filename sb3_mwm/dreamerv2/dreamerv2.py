@@ -9,9 +9,23 @@ from stable_baselines3.common.policies import BasePolicy
 from sb3_mwm.common.algorithm import DreamerAlgorithm
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 
-# DreamerV2's own settings where it differs from MWM (SPEC §9): ELU after the prior's input layer,
-# and 1 free nat on the batch-mean KL (dmc_vision). Everything else is shared with MWM.
-DREAMERV2_OVERRIDES: dict[str, Any] = {"img_in_activation": True, "free_bits": 1.0, "free_bits_per_element": False}
+# DreamerV2's own settings where it differs from MWM, checked against danijar/dreamerv2 (configs.yaml, nets.py)
+# and APV's Meta-World config (younggyoseo/apv, apv_finetuning/configs.yaml: the "DreamerV2 with larger
+# networks" of Seo et al. that the MWM paper's baseline follows). README, "The DreamerV2 baseline" has the
+# table with every field and where each was read. Everything else is MWM's (SPEC §9).
+DREAMERV2_OVERRIDES: dict[str, Any] = {
+    "img_in_activation": True,  # ELU after the prior's input layer (nets.py img_step)
+    "free_bits": 0.0,  # kl.free 0.0 (defaults; APV metaworld); dmc_vision has 1.0
+    "free_bits_per_element": False,  # free_avg: True, max(mean KL, free)
+    "reward_dist": "gaussian",  # reward_head dist: mse = Normal(out, 1)
+    "reward_norm_momentum": None,  # reward_norm momentum 1.0: the magnitude never moves from 1
+    "actor_std_form": "dreamerv2",  # trunc_normal: 2 sigmoid((x + init_std) / 2) + min_std, init_std 0
+    "actor_lr": 8e-5,  # actor_opt lr (dmc_vision; APV defaults)
+    "critic_lr": 8e-5,  # critic_opt lr (dmc_vision; APV defaults)
+    "pretrain_updates": 100,  # pretrain (dmc_vision; APV defaults)
+}
+# The tiny test preset raises every learning rate for short CI runs; there DreamerV2 keeps the preset's.
+_PRESET_KEEPS = {"tiny": ("actor_lr", "critic_lr")}
 
 
 class DreamerV2(DreamerAlgorithm):
@@ -19,7 +33,8 @@ class DreamerV2(DreamerAlgorithm):
 
     Paper: Hafner, Lillicrap, Norouzi, Ba, *Mastering Atari with Discrete World Models*, ICLR 2021,
     https://arxiv.org/abs/2010.02193; reference code https://github.com/danijar/dreamerv2. As in the
-    MWM paper ("DreamerV2 with larger networks", after APV): RSSM 1 024/1 024, dense layers 4x512.
+    MWM paper ("DreamerV2 with larger networks", after APV): RSSM 1 024/1 024, dense layers 4x512,
+    and DreamerV2's own reward head, KL, actor std, learning rates and pretraining (``DREAMERV2_OVERRIDES``).
     A CNN encoder reads pixels (``/255 - 0.5``) into the RSSM and a transposed-CNN decoder
     reconstructs them, so pixels train the whole world model. The RSSM, reward head, actor-critic,
     replay and schedule are MWM's own code; there is no autoencoder phase.
@@ -31,3 +46,9 @@ class DreamerV2(DreamerAlgorithm):
     default_policy: ClassVar[str] = "DreamerV2Policy"
     config_defaults: ClassVar[dict[str, Any]] = DREAMERV2_OVERRIDES
     policy: DreamerV2Policy
+
+    @classmethod
+    def preset_defaults(cls, preset: str) -> dict[str, Any]:
+        """DreamerV2's settings over the preset's, except the learning rates the ``tiny`` test preset raises."""
+        keep = _PRESET_KEEPS.get(preset, ())
+        return {key: value for key, value in cls.config_defaults.items() if key not in keep}

@@ -92,6 +92,10 @@ class MWM(DreamerAlgorithm):
         return metrics
 
     def _before_training(self) -> None:
+        self._initialise_autoencoder()
+        super()._before_training()
+
+    def _initialise_autoencoder(self) -> None:
         if self.ae_initialized or self.config.freeze_autoencoder:
             return
         updates = self.config.ae_init_updates
