@@ -38,7 +38,7 @@ def deterministic_actions(model, steps=5, seed=3):
 
     env = PixelPointMass(episode_length=20)
     obs, _ = env.reset(seed=seed)
-    torch.manual_seed(seed)  # repeats without it too (the posterior's mode); kept for configs that sample
+    # No torch seeding: deterministic=True takes the posterior's and the actor's modes, so actions repeat as they are.
     state, actions = None, []
     for t in range(steps):
         action, state = model.predict(obs, state=state, episode_start=np.array([t == 0]), deterministic=True)
