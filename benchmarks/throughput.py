@@ -304,6 +304,10 @@ def _convolution_flop(name: str, shapes: list, args: list) -> int:
     return one_pass * (int(bool(mask[0])) + int(bool(mask[1])))
 
 
+REST_OPS = 12
+"""Op kinds of the time outside the products kept per update, the largest first."""
+
+
 def product_breakdown(model) -> dict[str, dict]:
     """Where one training iteration's CPU time goes: products against everything else, per update.
 
@@ -340,7 +344,9 @@ def product_breakdown(model) -> dict[str, dict]:
         elif event.name in ATTENTION_OPS and convolution is None:
             flop = _attention_flop(event.name, event.input_shapes)
         elif convolution is None:
-            continue  # not a product
+            ops = record.setdefault("ops", defaultdict(float))
+            ops[event.name] += seconds  # not a product: the rest, by op kind
+            continue
         if not backward:
             kind = "forward"
         elif shape is not None and shape[2] > max(shape[1], shape[3]):
@@ -354,6 +360,8 @@ def product_breakdown(model) -> dict[str, dict]:
     for part, record in parts.items():
         out[part] = {"seconds": record["seconds"], "product_seconds": record["product_seconds"]}
         out[part]["other_seconds"] = record["seconds"] - record["product_seconds"]
+        ops = sorted(record.get("ops", {}).items(), key=lambda item: -item[1])
+        out[part]["rest_by_op"] = dict(ops[:REST_OPS])
         for kind in ("forward", "backward_weight", "backward_other"):
             seconds, tflop = record[f"{kind}_seconds"], record[f"{kind}_tflop"]
             out[part][kind] = {"seconds": seconds, "tflop": tflop, "gflops": tflop * 1e3 / seconds if seconds else 0.0}
@@ -372,6 +380,12 @@ def _print_products(key: tuple[str, str], breakdown: dict[str, dict]) -> None:
             f"{r[k]['seconds']:7.2f} ({r[k]['gflops']:5.0f})" for k in ("forward", "backward_weight", "backward_other")
         )
         print(f"{part:<6} {r['seconds']:7.2f} {r['product_seconds']:9.2f} {kinds} {r['other_seconds']:7.2f}")
+    for part in ("ae", "wm", "ac", "other"):
+        if breakdown.get(part, {}).get("rest_by_op"):
+            ops = ", ".join(
+                f"{name.removeprefix('aten::')} {sec:.2f}" for name, sec in breakdown[part]["rest_by_op"].items()
+            )
+            print(f"  rest of {part} by op (s): {ops}")
 
 
 def _report(results: dict[str, dict], amp: str, args) -> dict:

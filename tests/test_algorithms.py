@@ -31,7 +31,22 @@ algos = pytest.mark.parametrize("algo", ALGOS, ids=["mwm", "dreamerv2"])
 
 
 def fast_model(algo=MWM, env=None, **kwargs):
-    return algo(env if env is not None else PixelPointMass(episode_length=20), **{**FAST, "seed": 0, **kwargs})
+    fast = {**FAST, "pretrain_updates": 3} if algo is DreamerV2 else FAST  # DreamerV2 pretrains 100 by default
+    return algo(env if env is not None else PixelPointMass(episode_length=20), **{**fast, "seed": 0, **kwargs})
+
+
+def test_dreamerv2_pretrains_once_after_the_prefill_and_not_again_after_loading(tmp_path):
+    model = fast_model(DreamerV2, pretrain_updates=7, train_every=5)
+    model.learn(60)  # the prefill only: no update yet
+    assert model.n_pretrain_updates == 0 and model.n_model_updates == 0
+    model.learn(10, reset_num_timesteps=False)  # 7 pretraining updates, then 2 iterations
+    assert model.n_pretrain_updates == 7 and model.n_model_updates == 7 + 2 and model.n_behavior_updates == 9
+    model.save(tmp_path / "model")
+    loaded = DreamerV2.load(tmp_path / "model", env=PixelPointMass(episode_length=20))
+    loaded.replay_buffer = model.replay_buffer  # as load_replay_buffer would restore it
+    loaded.learn(10, reset_num_timesteps=False)
+    assert loaded.n_pretrain_updates == 7 and loaded.n_model_updates == 9 + 2
+    assert MWM(PixelPointMass(), preset="tiny", _init_setup_model=False).config.pretrain_updates == 0
 
 
 def ae_updates(model):

@@ -223,11 +223,12 @@ def test_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert final["success_rates"][:n] == partial["success_rates"] and final["steps"][:n] == partial["steps"]
 
 
-def test_run_one_stops_and_continues(tmp_path):
-    spec = RunSpec(
+def _tiny_reach_spec(tmp_path, seed: int, **fields) -> RunSpec:
+    """A run of two evaluation points (300 and 500 env steps) on 50-step reach episodes, tiny sizes."""
+    overrides = {"learning_starts": 100, "ae_init_updates": 3, "train_every": 5, "batch_length": 8, "batch_size": 4}
+    defaults = dict(
         env_id="MetaWorldReach-v2",
         task="metaworld_reach",
-        seed=1,
         preset="tiny",
         out=str(tmp_path),
         budget=500,
@@ -237,8 +238,12 @@ def test_run_one_stops_and_continues(tmp_path):
         checkpoint_every=1,
         fast_render=True,
         env_kwargs={"episode_length": 50},
-        overrides={"learning_starts": 100, "ae_init_updates": 3, "train_every": 5, "batch_length": 8, "batch_size": 4},
     )
+    return RunSpec(seed=seed, **{**defaults, **fields, "overrides": {**overrides, **fields.get("overrides", {})}})
+
+
+def test_run_one_stops_and_continues(tmp_path):
+    spec = _tiny_reach_spec(tmp_path, seed=1)
     first = run_one(spec, max_points=1)
     assert first["steps"] == [300] and not first["finished"]
     final = run_one(spec)
@@ -408,6 +413,10 @@ def test_throughput_product_breakdown_splits_each_update(throughput, algo, amp, 
         assert sum(kind["seconds"] for kind in kinds) == pytest.approx(r["product_seconds"])
         # The backward passes run inside their update's scope: weight gradients are attributed to it.
         assert all(kind["tflop"] > 0 and kind["gflops"] > 0 for kind in kinds), (part, r)
+        # The rest by op kind: no product among them, at most the rest's time, the largest first.
+        rest = r["rest_by_op"]
+        assert rest and not set(rest) & (throughput.MATMUL_OPS | throughput.CONVOLUTION_OPS)
+        assert sum(rest.values()) <= r["other_seconds"] + 1e-9 and list(rest.values()) == sorted(rest.values())[::-1]
     assert breakdown["other"]["product_seconds"] == 0  # replay sampling and transfers multiply nothing
     # The products' FLOPs (matrix products and convolutions, from the profiled shapes) are what
     # FlopCounterMode counts for the same iteration.
@@ -506,28 +515,7 @@ def test_gpu_check_step_past_its_time_is_killed_with_its_helpers(gpu_check, tmp_
 
 
 def _protocol_spec(tmp_path, algo: str, seed: int) -> RunSpec:
-    return RunSpec(
-        env_id="MetaWorldReach-v2",
-        task="metaworld_reach",
-        seed=seed,
-        algo=algo,
-        preset="tiny",
-        out=str(tmp_path),
-        budget=500,
-        first_eval=300,
-        eval_every=200,
-        eval_episodes=2,
-        checkpoint_every=1,
-        fast_render=True,
-        env_kwargs={"episode_length": 50},
-        overrides={
-            "learning_starts": 100,
-            "ae_init_updates": 3,
-            "pretrain_updates": 2,
-            "batch_length": 8,
-            "batch_size": 4,
-        },
-    )
+    return _tiny_reach_spec(tmp_path, seed, algo=algo, eval_episodes=2, overrides={"pretrain_updates": 2})
 
 
 def test_runs_have_their_own_goal_sequences_and_methods_are_evaluated_on_paired_episodes(tmp_path, monkeypatch):

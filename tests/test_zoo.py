@@ -17,11 +17,6 @@ from tests.pointmass import PixelPointMass
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-# A tiny MWM through the zoo: 50-step Meta-World episodes, 300 policy steps, a few updates.
-TINY = [
-    "preset:'tiny'", "learning_starts:100", "ae_init_updates:5", "train_every:5", "batch_size:4", "batch_length:8",
-]  # fmt: skip
-ENV_KWARGS = ["--env-kwargs", "fast_render:True", "episode_length:50"]
 
 LOAD_AND_ACT = """
 import json, sys
@@ -87,53 +82,46 @@ def test_shipped_zoo_hyperparams_cover_every_id_and_match_their_generator():
         assert "is_success" in push["monitor_kwargs"] and entries["DMCWalkerWalk-v0"]["preset"] == "dmc"
 
 
-def _zoo(tmp_path, *args, timeout=600):
-    out = subprocess.run(
-        [sys.executable, "-m", "sb3_mwm.zoo", *args],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        cwd=tmp_path,
-        timeout=timeout,
-    )
-    return out
+def readme_zoo_commands() -> list[list[str]]:
+    """The README's ``python -m sb3_mwm.zoo`` commands, split as a shell would."""
+    import shlex
+
+    from tests.test_readme import shell_commands
+
+    return [shlex.split(c) for c in shell_commands() if c.startswith("python -m sb3_mwm.zoo ")]
 
 
-def test_zoo_trains_enjoys_and_packages_for_the_hub(tmp_path, monkeypatch):
-    train = _zoo(
-        tmp_path,
-        *["train", "--algo", "mwm", "--env", "MetaWorldReach-v2", "-f", "logs", "-n", "300", "--seed", "0"],
-        *["--eval-freq", "-1", "--num-threads", "1", *ENV_KWARGS, "-params", *TINY],
+def _zoo(tmp_path, words: list[str], timeout=600):
+    assert words[:3] == ["python", "-m", "sb3_mwm.zoo"]
+    return subprocess.run(
+        [sys.executable, *words[1:]], capture_output=True, text=True, env=ENV, cwd=tmp_path, timeout=timeout
     )
+
+
+def test_readme_zoo_commands_train_enjoy_record_and_package_for_the_hub(tmp_path, monkeypatch):
+    commands = readme_zoo_commands()
+    assert [words[3] for words in commands] == ["train", "enjoy", "record_video", "push_to_hub"]
+    train, enjoy, record, hub = (_zoo(tmp_path, words) for words in commands)
     assert train.returncode == 0, train.stdout[-3000:] + train.stderr[-3000:]
     run = tmp_path / "logs" / "mwm" / "MetaWorldReach-v2_1"
     assert (run / "MetaWorldReach-v2.zip").exists() and (run / "0.monitor.csv").exists()
     config = (run / "MetaWorldReach-v2" / "config.yml").read_text()
     assert "MWMPolicy" in config and "tiny" in config and "is_success" in config  # our yml, with -params
     assert "is_success" in (run / "0.monitor.csv").read_text().splitlines()[1]
-    enjoy = _zoo(
-        tmp_path,
-        *["enjoy", "--algo", "mwm", "--env", "MetaWorldReach-v2", "-f", "logs", "--exp-id", "1", "-n", "60"],
-        *["--no-render", "--num-threads", "1", *ENV_KWARGS],
-    )
     assert enjoy.returncode == 0 and "Episode Reward" in enjoy.stdout, enjoy.stdout[-2000:] + enjoy.stderr[-2000:]
+    assert record.returncode == 0 and list((run / "videos").glob("*.mp4")), record.stderr[-2000:]
     # The Hub: everything on disk, then the upload refused without network, clearly.
-    hub = _zoo(
-        tmp_path,
-        *["push_to_hub", "--algo", "mwm", "--env", "MetaWorldReach-v2", "-f", "logs", "--exp-id", "1"],
-        *["--repo-id", "someone/mwm-reach", "--n-eval-episodes", "2"],
-    )
     assert hub.returncode != 0 and "The package is complete in hub/mwm-reach" in hub.stderr, hub.stderr[-2000:]
     folder = tmp_path / "hub" / "mwm-reach"
     card = (folder / "README.md").read_text()
     assert "sb3-mwm" in card and "Preset: `tiny`" in card and "Masked World Models" in card and "2206.14244" in card
-    assert json.loads((folder / "results.json").read_text())["n_eval_episodes"] == 2
+    assert json.loads((folder / "results.json").read_text())["n_eval_episodes"] == 10
     assert (folder / "replay.mp4").stat().st_size > 1000
     import zipfile
 
     with zipfile.ZipFile(folder / "mwm-MetaWorldReach-v2.zip") as archive:
         assert "policy.pth" in archive.namelist() and not any("replay" in n for n in archive.namelist())
-    # load_from_hub's file loads with MWM.load (the download itself stubbed: no network here).
+    # The README's load_from_hub + MWM.load (the download itself stubbed: no network here).
     import huggingface_hub
 
     from sb3_mwm.hub import load_from_hub
@@ -146,11 +134,10 @@ def test_zoo_trains_enjoys_and_packages_for_the_hub(tmp_path, monkeypatch):
 
     monkeypatch.setattr(huggingface_hub, "hf_hub_download", fake_download)
     monkeypatch.setenv("TRUST_REMOTE_CODE", "True")
-    path = load_from_hub("someone/mwm-reach", "mwm-MetaWorldReach-v2.zip")
+    path = load_from_hub("you/mwm-reach", "mwm-MetaWorldReach-v2.zip")
     model = MWM.load(path)
-    assert calls == [("someone/mwm-reach", "mwm-MetaWorldReach-v2.zip")] and model.config.preset == "tiny"
-    obs = np.zeros((64, 64, 3), np.uint8)
-    assert model.predict(obs, deterministic=True)[0].shape == (4,)
+    assert calls == [("you/mwm-reach", "mwm-MetaWorldReach-v2.zip")] and model.config.preset == "tiny"
+    assert model.predict(np.zeros((64, 64, 3), np.uint8), deterministic=True)[0].shape == (4,)
 
 
 def test_hub_upload_without_network_names_the_folder(tmp_path, monkeypatch):
