@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The fair comparison's runs (MWM small against the like-for-like DreamerV2 small), resumable: one queue per
 # algorithm, pinned to one core with one torch thread, task by task, seeds 0 1 2, 50K env steps, 10 episodes
-# every 10K. A killed queue restarted with the same OUT resumes each run from its last checkpoint.
+# every 10K. A killed queue restarted with the same OUT resumes each run from its last checkpoint (taken at
+# every evaluation point and every 20 minutes between them: a session's end loses at most 20 minutes).
 #
 #   nohup bash benchmarks/fair_cpu.sh mwm 0 /work/runs/fair > fair_mwm.log 2>&1 &
 #   nohup bash benchmarks/fair_cpu.sh dreamerv2 1 /work/runs/fair > fair_dreamerv2.log 2>&1 &
@@ -18,5 +19,6 @@ export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=1
 for task in plate-slide-back button-press-wall plate-slide-side window-open window-close; do
   taskset -c "$core" python benchmarks/metaworld50.py --algo "$algo" --preset small --tasks "$task" --seeds 0 1 2 \
     --budget-scale 0.1 --eval-every 10000 --fast-render --threads 1 --workers 1 --checkpoint-every 1 \
+    --checkpoint-minutes 20 \
     --poll 300 --out "$out" || exit 1
 done

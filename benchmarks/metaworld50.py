@@ -42,6 +42,9 @@ def parse_args(argv=None):
     add_run_arguments(parser, preset="metaworld", out="benchmarks/out/metaworld50")
     add_metaworld_arguments(parser)
     parser.add_argument("--checkpoint-every", type=int, default=5, help="evaluation points between checkpoints")
+    parser.add_argument(
+        "--checkpoint-minutes", type=float, default=0.0, help="also checkpoint between points this often (0: never)"
+    )
     parser.add_argument("--threads", type=int, default=0, help="torch threads per worker (0: default)")
     parser.add_argument("--reference-only", action="store_true", help="aggregate the authors' curves; no training")
     parser.add_argument(
@@ -82,6 +85,7 @@ def main(argv=None) -> None:
             args.budget_scale,
             algo=args.algo,
             checkpoint_every=args.checkpoint_every,
+            checkpoint_minutes=args.checkpoint_minutes,
             threads=args.threads,
             command=command_line("benchmarks/metaworld50.py", argv),
             **metaworld_run_fields(args),

@@ -159,6 +159,11 @@ def eval_episode_seeds(run_seed: int, point: int, episodes: int) -> list[int]:
     return list(range(first, first + episodes))
 
 
+def resume_env_seed(run_seed: int, policy_steps: int) -> int:
+    """Seed of the training env's first reset in a resumed segment (checkpoint at ``policy_steps``)."""
+    return int(np.random.SeedSequence([run_seed, policy_steps, 0x5E5]).generate_state(1)[0] % 2**31)
+
+
 def train_env_seed(run_seed: int, point: int) -> int:
     """Seed of the training env's reset after evaluation point ``point``: training goes on with a goal
     sequence of the run's own (an evaluation reseeds the env it runs on, which is the training env)."""
@@ -187,6 +192,13 @@ class RunSpec:
     eval_episodes: int = 10
     checkpoint_every: int = 5
     """Evaluation points between checkpoints of the model and its replay."""
+    checkpoint_minutes: float = 0.0
+    """Also checkpoint between evaluation points once this many minutes have passed since the last
+    checkpoint (0: at evaluation points only), so that a run stopped between two slow points loses at most
+    that much. Training then goes in ``chunk_steps`` pieces, checkpointed at their ends."""
+    chunk_steps: int = 250
+    """Policy steps per piece with ``checkpoint_minutes`` (250: one Meta-World episode, so that a checkpoint
+    falls between episodes)."""
     action_repeat: int = 2
     fast_render: bool = False
     threads: int = 0
@@ -371,8 +383,8 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     if checkpoint.exists() and (replay / "meta.json").exists() and result is not None:
         model = algorithm.load(checkpoint, env=env, device=spec.device)
         model.load_replay_buffer(replay)
-        if result.get("train_env_seeds"):  # a fresh env: the goal sequence the checkpoint's segment went on with
-            model.env.seed(result["train_env_seeds"][-1])
+        # A fresh env: a goal sequence of this run's own, new for the step the checkpoint was taken at.
+        model.env.seed(resume_env_seed(spec.seed, model.num_timesteps))
     else:
         # A replay sized to the run's budget, not the default 2M steps (a 50K-env-step run needs 25K).
         overrides = {"buffer_size": spec.eval_points()[-1] + 1000, **spec.overrides}
@@ -401,6 +413,8 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             "segments": [],
         }
     result.setdefault("segments", []).append(_segment_record(model))
+    if model.num_timesteps:
+        result["segments"][-1]["env_seed"] = resume_env_seed(spec.seed, model.num_timesteps)
     # Training metrics as CSV, one file per resumed segment (SB3's CSV writer truncates an existing file).
     from stable_baselines3.common.logger import configure
 
@@ -414,7 +428,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         if point * spec.action_repeat in result["steps"]:
             continue
         if model.num_timesteps < point:
-            model.learn(point - model.num_timesteps, reset_num_timesteps=model.num_timesteps == 0)
+            _learn_until(model, point, spec)
         index = len(result["steps"])
         seeds = eval_episode_seeds(spec.seed, index, spec.eval_episodes)
         success, episode_return = _evaluate(model, eval_env, seeds, spec.eval_protocol)
@@ -445,6 +459,19 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         shutil.rmtree(replay, ignore_errors=True)  # the final model stays; the replay is large
     env.close()
     return result
+
+
+def _learn_until(model, point: int, spec: RunSpec) -> None:
+    """Train to ``point`` policy steps, checkpointing every ``spec.checkpoint_minutes`` (if set) between pieces."""
+    if not spec.checkpoint_minutes:
+        model.learn(point - model.num_timesteps, reset_num_timesteps=model.num_timesteps == 0)
+        return
+    last = time.time()
+    while model.num_timesteps < point:
+        model.learn(min(spec.chunk_steps, point - model.num_timesteps), reset_num_timesteps=model.num_timesteps == 0)
+        if model.num_timesteps < point and time.time() - last >= 60 * spec.checkpoint_minutes:
+            _checkpoint(model, spec.folder)
+            last = time.time()
 
 
 def _checkpoint(model, folder: pathlib.Path) -> None:

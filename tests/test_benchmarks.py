@@ -641,3 +641,27 @@ def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
     saved = json.loads((tmp_path / "aggregate.json").read_text())
     assert saved["ours"]["runs_per_task"] == 2 and saved["paper"]["runs_per_task"] == 5
     assert (tmp_path / "aggregate.png").stat().st_size > 5_000
+
+
+def test_timed_checkpoints_between_points_and_a_resume_from_one(tmp_path, monkeypatch):
+    import sb3_mwm.benchmarking as benchmarking
+
+    spec = _tiny_reach_spec(tmp_path, seed=3, checkpoint_minutes=1e-9, chunk_steps=25)
+    taken = []
+    checkpoint = benchmarking._checkpoint
+
+    def record(model, folder):
+        taken.append(model.num_timesteps)
+        checkpoint(model, folder)
+        if model.num_timesteps > 150:  # a checkpoint between the two points: stop there, as a killed job would
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(benchmarking, "_checkpoint", record)
+    with pytest.raises(KeyboardInterrupt):
+        run_one(spec)
+    assert taken == [25, 50, 75, 100, 125, 150, 175]  # after every 25-step piece, and at the 300-env-step point
+    monkeypatch.setattr(benchmarking, "_checkpoint", checkpoint)
+    final = run_one(spec)  # resumes from the checkpoint between the points
+    assert final["finished"] and final["steps"] == [300, 500]
+    assert [s["policy_steps"] for s in final["segments"]] == [0, 175]
+    assert final["segments"][1]["env_seed"] == benchmarking.resume_env_seed(3, 175)
