@@ -4,6 +4,7 @@
 # every 10K. A killed queue restarted with the same OUT resumes each run from its last checkpoint (taken at
 # every evaluation point and every 20 minutes between them: a session's end loses at most 20 minutes).
 #
+# With the project's venv active (. .venv/bin/activate):
 #   nohup bash benchmarks/fair_cpu.sh mwm 0 /work/runs/fair > fair_mwm.log 2>&1 &
 #   nohup bash benchmarks/fair_cpu.sh dreamerv2 1 /work/runs/fair > fair_dreamerv2.log 2>&1 &
 #   python benchmarks/metaworld50.py --summary-only --out /work/runs/fair   # summary.md, aggregate.md, plots
