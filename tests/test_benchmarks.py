@@ -523,7 +523,7 @@ def test_runs_have_their_own_goal_sequences_and_methods_are_evaluated_on_paired_
 
     import numpy as np
 
-    from sb3_mwm.benchmarking import eval_episode_seeds, train_env_seed
+    from sb3_mwm.benchmarking import eval_episode_seeds, resume_env_seed, train_env_seed
     from sb3_mwm.common.config import MWMConfig
     from sb3_mwm.envs.metaworld import MetaWorldEnv
 
@@ -547,13 +547,18 @@ def test_runs_have_their_own_goal_sequences_and_methods_are_evaluated_on_paired_
         logs[algo, seed] = list(resets)
     resumed = results["mwm", 1]
     assert [segment["policy_steps"] for segment in resumed["segments"]] == [0, 150]
+    # Training after the first evaluation went on from the run's own seed: the post-evaluation seed, or in
+    # the resumed run (stopped right after that evaluation) the resumed segment's seed.
+    after = {key: result["train_env_seeds"][0] for key, result in results.items()}
+    after["mwm", 1] = resume_env_seed(1, 150)
+    assert resumed["segments"][1]["env_seed"] == after["mwm", 1]
     for key, result in results.items():
         seeds = [eval_episode_seeds(key[1], i, 2) for i in range(2)]
         assert result["evaluation"]["episode_seeds"] == seeds and result["evaluation"]["protocol"] == "authors"
         assert result["train_env_seeds"] == [train_env_seed(key[1], i) for i in range(2)]
         # Every evaluation episode was reset with its seed, and training went on from the run's own seed.
         seeded = [s for s, _ in logs[key] if s is not None]
-        assert seeds[0][0] in seeded and seeds[1][1] in seeded and result["train_env_seeds"][0] in seeded
+        assert seeds[0][0] in seeded and seeds[1][1] in seeded and after[key] in seeded
     # Paired: both methods met the same evaluation episodes (same seeds, same first frames) at the same point.
     frames = {key: {s: f for s, f in log if s is not None} for key, log in logs.items()}
     for s in eval_episode_seeds(0, 0, 2) + eval_episode_seeds(0, 1, 2):
@@ -565,10 +570,11 @@ def test_runs_have_their_own_goal_sequences_and_methods_are_evaluated_on_paired_
 
     def after_first_eval(key):  # first frames of the training episodes that follow the first evaluation
         log = logs[key]
-        start = [s for s, _ in log].index(results[key]["train_env_seeds"][0])
+        start = [s for s, _ in log].index(after[key])
         return [f for _, f in log[start : start + 3]]
 
     assert results["mwm", 0]["train_env_seeds"][0] != results["mwm", 1]["train_env_seeds"][0]
+    assert after["mwm", 0] != after["mwm", 1]
     assert after_first_eval(("mwm", 0))[0] != after_first_eval(("mwm", 1))[0]
     # The record names every resolved config field, the code and machine of each segment.
     record = results["dreamerv2", 0]
