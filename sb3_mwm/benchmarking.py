@@ -463,13 +463,15 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
 
 def _learn_until(model, point: int, spec: RunSpec) -> None:
     """Train to ``point`` policy steps, checkpointing every ``spec.checkpoint_minutes`` (if set) between pieces."""
-    if not spec.checkpoint_minutes:
-        model.learn(point - model.num_timesteps, reset_num_timesteps=model.num_timesteps == 0)
-        return
+    chunk = spec.chunk_steps if spec.checkpoint_minutes else point  # without timed checkpoints: one piece
     last = time.time()
     while model.num_timesteps < point:
-        model.learn(min(spec.chunk_steps, point - model.num_timesteps), reset_num_timesteps=model.num_timesteps == 0)
-        if model.num_timesteps < point and time.time() - last >= 60 * spec.checkpoint_minutes:
+        model.learn(min(chunk, point - model.num_timesteps), reset_num_timesteps=model.num_timesteps == 0)
+        if (
+            spec.checkpoint_minutes
+            and model.num_timesteps < point
+            and time.time() - last >= 60 * spec.checkpoint_minutes
+        ):
             _checkpoint(model, spec.folder)
             last = time.time()
 
@@ -903,7 +905,7 @@ def aggregate_table(ours: dict, paper: dict | None = None) -> list[str]:
     lines = [
         f"Aggregates over {len(ours['tasks'])} task(s) × {ours['runs_per_task']} seed(s) per method "
         f"({', '.join(key_task(t) if t.startswith('metaworld_') else t for t in ours['tasks'])}): "
-        f"point estimate [95 % stratified bootstrap CI, {ours['reps']:,} resamples] (rliable).",
+        f"point estimate [95 % stratified bootstrap CI, {ours['reps']:,} resamples] (rliable's estimators).",
         "",
         "| env steps | source | "
         + " | ".join(
