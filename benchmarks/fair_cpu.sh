@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The fair comparison's runs (MWM small against the like-for-like DreamerV2 small), resumable: one queue per
-# algorithm, pinned to one core with one torch thread, task by task, seeds 0 1 2, 50K env steps, 10 episodes
-# every 10K. A killed queue restarted with the same OUT resumes each run from its last checkpoint (taken at
+# algorithm, pinned to one core with one torch thread, seed by seed over the tasks, 50K env steps, 10
+# episodes every 10K. A killed queue restarted with the same OUT resumes each run from its last checkpoint (taken at
 # every evaluation point and every 20 minutes between them: a session's end loses at most 20 minutes).
 #
 # With the project's venv active (. .venv/bin/activate):
@@ -17,9 +17,15 @@ algo=${1:?mwm or dreamerv2}; core=${2:?a CPU core}; out=${3:?output folder}
 code=${CODE:-$(cd "$(dirname "$0")/.." && pwd)}
 cd "$code"
 export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=1
-for task in plate-slide-back button-press-wall plate-slide-side window-open window-close; do
-  taskset -c "$core" python benchmarks/metaworld50.py --algo "$algo" --preset small --tasks "$task" --seeds 0 1 2 \
+# Seed by seed across the four separating tasks (one seed of each gives the first stratified aggregate),
+# then window-close. A run already started (plate-slide-back seed 0) resumes where it stopped.
+run() {  # task, seed
+  taskset -c "$core" python benchmarks/metaworld50.py --algo "$algo" --preset small --tasks "$1" --seeds "$2" \
     --budget-scale 0.1 --eval-every 10000 --fast-render --threads 1 --workers 1 --checkpoint-every 1 \
     --checkpoint-minutes 20 \
     --poll 300 --out "$out" || exit 1
+}
+for seed in 0 1 2; do
+  for task in plate-slide-back button-press-wall plate-slide-side window-open; do run "$task" "$seed"; done
 done
+for seed in 0 1 2; do run window-close "$seed"; done

@@ -1,11 +1,13 @@
 """The DreamerV2 baseline's own parts: CNN encoder/decoder, pixel gradients, gradient isolation."""
 
+import pytest
 import torch
+from torch import nn
 
 from sb3_mwm.common.config import get_config
 from sb3_mwm.common.utils import parameter_counts
 from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
-from sb3_mwm.dreamerv2.networks import ConvDecoder, ConvEncoder, scale_images
+from sb3_mwm.dreamerv2.networks import ConvDecoder, ConvEncoder, conv_transpose_subpixel, scale_images
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 from tests.helpers import ACTION_SPACE, OBS_SPACE, random_batch, tiny_config
 
@@ -43,6 +45,47 @@ def test_decoder_first_layer_as_a_product_is_the_transposed_conv():
     inputs = [feature, first.weight, first.bias]
     for got, want in zip(torch.autograd.grad(images, inputs, grad), torch.autograd.grad(reference, inputs, grad)):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("cin, cout, kernel, size", [(12, 6, 5, 5), (6, 4, 6, 13), (4, 3, 6, 30), (3, 5, 3, 7)])
+def test_subpixel_forward_is_the_transposed_conv(cin, cout, kernel, size):
+    """The decoder's transposed convs computed forward as a stride-1 conv + pixel shuffle: the same
+    outputs (up to rounding order) and the transposed conv's own gradients."""
+    torch.manual_seed(0)
+    layer = nn.ConvTranspose2d(cin, cout, kernel, stride=2)
+    x = torch.randn(3, cin, size, size, requires_grad=True)
+    got, want = conv_transpose_subpixel(x, layer), layer(x)
+    assert got.shape == want.shape and got.is_contiguous()
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    grad = torch.randn_like(want)
+    inputs = [x, layer.weight, layer.bias]
+    for a, b in zip(torch.autograd.grad(got, inputs, grad), torch.autograd.grad(want, inputs, grad), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    only_x = torch.autograd.grad(conv_transpose_subpixel(x, layer).sum(), x)[0]  # a partial mask
+    torch.testing.assert_close(only_x, torch.autograd.grad(layer(x).sum(), x)[0])
+
+
+def test_decoder_with_and_without_the_subpixel_forward():
+    """The whole decoder, fp32 and under CPU bf16 autocast: outputs, loss gradients of every parameter."""
+    torch.manual_seed(0)
+    config = get_config("tiny")
+    decoder = ConvDecoder(config.feature_size, config)
+    feature, target = torch.randn(4, config.feature_size), torch.rand(4, 3, 64, 64) - 0.5
+    for dtype, tolerance in ((None, 1e-5), (torch.bfloat16, 2e-2)):
+        results = []
+        for subpixel in (True, False):
+            decoder.subpixel_forward = subpixel
+            decoder.zero_grad()
+            with torch.autocast("cpu", dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+                images = decoder(feature)
+                loss = decoder.loss(feature, target).mean()
+            loss.backward()
+            results.append((images.float(), [p.grad.clone() for p in decoder.parameters()]))
+        (images, grads), (reference, reference_grads) = results
+        scale = reference.abs().max()
+        assert (images - reference).abs().max() <= tolerance * scale
+        for got, want in zip(grads, reference_grads, strict=True):
+            assert (got - want).abs().max() <= tolerance * max(want.abs().max(), 1e-6)
 
 
 def test_paper_size_matches_the_paper():

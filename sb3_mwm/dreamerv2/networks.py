@@ -7,7 +7,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_mwm.common.config import MWMConfig
-from sb3_mwm.common.layers import init_dense, sincos_2d
+from sb3_mwm.common.layers import autocast_dtype, init_dense, sincos_2d
 from sb3_mwm.common.token_vit import FeatureDecoder, FeatureEncoder
 
 
@@ -59,6 +59,7 @@ class ConvDecoder(nn.Module):
             if i < 3:
                 layers.append(nn.ELU())
         self.net = nn.Sequential(*layers)
+        self.subpixel_forward = True  # CPU: the transposed convs' forward in sub-pixel form (see below)
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
         """(..., F) -> (..., 3, 64, 64) mean images in the [-0.5, 0.5] scale."""
@@ -71,11 +72,76 @@ class ConvDecoder(nn.Module):
         channels, kernel = first.out_channels, first.kernel_size
         bias = first.bias.repeat_interleave(kernel[0] * kernel[1])  # (C * k * k,), channel-major as the weight
         x = F.linear(x, first.weight.flatten(1).t(), bias).view(-1, channels, *kernel)
-        return self.net[1:](x).view(*lead, 3, 64, 64)
+        for layer in self.net[1:]:
+            if isinstance(layer, nn.ConvTranspose2d) and self.subpixel_forward and _subpixel_applies(x):
+                x = conv_transpose_subpixel(x, layer)
+            else:
+                x = layer(x)
+        return x.view(*lead, 3, 64, 64)
 
     def loss(self, feature: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """(B, T) negative log-likelihoods (up to a constant) of the (B, T, C, H, W) target images."""
         return 0.5 * ((self(feature) - target) ** 2).sum((-3, -2, -1))
+
+
+def subpixel_weight(weight: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """A stride-2 transposed conv's (in, out, k, k) weight as a stride-1 conv's (4 out, in, s, s), s = ceil(k/2).
+
+    Output pixel 2m + p of the transposed conv sums input m - j times tap 2j + p: per output parity a
+    correlation with the flipped, parity-strided kernel (zero taps past k), which a pixel shuffle
+    interleaves. Output channel order is (out, row parity, column parity), as ``pixel_shuffle`` reads it.
+    """
+    cin, cout, k, _ = weight.shape
+    s = (k + 1) // 2
+    padded = F.pad(weight, (0, 2 * s - k, 0, 2 * s - k))
+    return padded.view(cin, cout, s, 2, s, 2).flip(2, 4).permute(1, 3, 5, 0, 2, 4).reshape(4 * cout, cin, s, s), s
+
+
+def _subpixel_applies(x: torch.Tensor) -> bool:
+    return x.device.type == "cpu" and not torch.compiler.is_compiling()
+
+
+def conv_transpose_subpixel(x: torch.Tensor, layer: nn.ConvTranspose2d) -> torch.Tensor:
+    """``layer(x)`` for a stride-2, unpadded transposed conv: forward as one stride-1 conv and a pixel
+    shuffle, backward as the transposed conv's own (:class:`_SubpixelConvTranspose`); casts as CPU
+    autocast would."""
+    if layer.stride != (2, 2) or layer.padding != (0, 0) or layer.output_padding != (0, 0) or layer.groups != 1:
+        return layer(x)
+    weight, bias = layer.weight, layer.bias
+    dtype = autocast_dtype(x.device.type)
+    if dtype is not None:
+        x, weight, bias = x.to(dtype), weight.to(dtype), bias.to(dtype)
+    with torch.autocast(x.device.type, enabled=False):
+        return _SubpixelConvTranspose.apply(x, weight, bias)
+
+
+class _SubpixelConvTranspose(torch.autograd.Function):
+    """A stride-2 transposed conv whose forward runs as a stride-1 conv of the :func:`subpixel_weight`
+    and a pixel shuffle, and whose gradients are the transposed conv's own, from the same kernels.
+
+    On CPU oneDNN's transposed-conv forward is the slow direction: at the `small` preset's 768 frames
+    the last decoder layer (24 -> 3 channels, 30 -> 64 pixels) takes 648 ms as a transposed conv and 249
+    ms in this form (benchmarks/results/throughput.md); the sub-pixel conv's weight gradient is the slower
+    one, so the backward stays native. Values equal the transposed conv's up to fp32 rounding order.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        sub, s = subpixel_weight(weight)
+        k = weight.shape[-1]
+        height, width = (x.shape[-2] - 1) * 2 + k, (x.shape[-1] - 1) * 2 + k
+        out = F.conv2d(x, sub, bias.repeat_interleave(4), padding=s - 1)
+        return F.pixel_shuffle(out, 2)[..., :height, :width].contiguous()
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        mask = [bool(need) for need in ctx.needs_input_grad]
+        grads = torch.ops.aten.convolution_backward(
+            grad.contiguous(), x, weight, [weight.shape[1]], [2, 2], [0, 0], [1, 1], True, [0, 0], 1, mask
+        )
+        return tuple(g if need else None for g, need in zip(grads, mask, strict=True))
 
 
 def scale_images(frames: torch.Tensor) -> torch.Tensor:
