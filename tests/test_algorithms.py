@@ -124,7 +124,8 @@ def test_learn_with_two_envs_callbacks_logger_and_tensorboard(algo, tmp_path):
     assert list((tmp_path / "ckpt").glob("mwm_*_steps.zip"))
     assert evaluation.evaluations_results and len(evaluation.evaluations_successes[0]) == 2
     header = (tmp_path / "log" / "progress.csv").read_text().splitlines()[0].split(",")
-    keys = ["train/ae_loss", "train/time_ae_ms"] if algo is MWM else []
+    # the last initialisation / pretraining update's metrics, logged under their prefix
+    keys = ["train/ae_loss", "train/time_ae_ms", "train/init_ae_loss"] if algo is MWM else ["train/pretrain_model_loss"]
     keys += ["train/model_loss", "train/kl", "train/actor_loss", "train/critic_loss", "train/actor_entropy"]
     keys += ["train/imagined_return", "train/time_model_ms", "train/time_behavior_ms", "train/model_grad_norm"]
     for key in [*keys, "time/fps", "rollout/success_rate"]:

@@ -378,15 +378,29 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
             return
         if self.verbose:
             print(f"Pretraining the world model and actor-critic with {remaining} updates")
+
+        def update(timings: dict[str, float]) -> dict[str, torch.Tensor]:
+            metrics = self._model_and_behavior_update(timings)
+            self.n_pretrain_updates += 1
+            return metrics
+
+        self._repeat_updates(update, remaining, "pretrain")
+
+    def _repeat_updates(self, update, count: int, prefix: str, progress: str | None = None) -> None:
+        """``count`` calls of ``update(timings)`` before training (DreamerV2's pretraining, MWM's AE
+        initialisation): the weights checked for finiteness every 100 updates and after the last, whose
+        metrics are logged as ``train/<prefix>_<key>``; with ``verbose``, ``progress`` (a metric's name)
+        is printed ten times along the way."""
         timings: dict[str, float] = defaultdict(float)
         last: dict[str, torch.Tensor] = {}
-        for i in range(remaining):
-            last = self._model_and_behavior_update(timings)
-            self.n_pretrain_updates += 1
-            if (i + 1) % 100 == 0 or i + 1 == remaining:
+        for i in range(count):
+            last = update(timings)
+            if (i + 1) % 100 == 0 or i + 1 == count:
                 self.policy.check_finite()
+            if progress and self.verbose >= 1 and (i + 1) % max(count // 10, 1) == 0:
+                print(f"  {prefix} {i + 1}/{count}: {progress} {float(last[progress]):.4f}")
         for key, value in last.items():
-            self.logger.record(f"train/pretrain_{key}", float(value))
+            self.logger.record(f"train/{prefix}_{key}", float(value))
 
     def train(self, gradient_steps: int, batch_size: int) -> None:
         """``gradient_steps`` training iterations; every returned metric is logged under ``train/``."""

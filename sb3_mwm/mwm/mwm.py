@@ -101,16 +101,7 @@ class MWM(DreamerAlgorithm):
         updates = self.config.ae_init_updates
         if self.verbose:
             print(f"Initialising the autoencoder with {updates} updates (lr warm-up over {self.config.ae_warmup})")
-        timings: dict[str, float] = {"ae": 0.0}
-        last: dict[str, torch.Tensor] = {}
-        for i in range(updates):
-            last = self._autoencoder_update(timings)
-            if (i + 1) % 100 == 0 or i + 1 == updates:
-                self.policy.check_finite()
-            if self.verbose >= 1 and (i + 1) % max(updates // 10, 1) == 0:
-                print(f"  AE init {i + 1}/{updates}: loss {float(last['ae_loss']):.4f}")
-        for key, value in last.items():
-            self.logger.record(f"train/init_{key}", float(value))
+        self._repeat_updates(self._autoencoder_update, updates, "init", progress="ae_loss")
         self.ae_initialized = True
 
     def log_images(self) -> None:
