@@ -340,19 +340,13 @@ def _evaluate(model, env, seeds: list[int], protocol: str) -> tuple[float, float
 
 
 def _segment_record(model) -> dict:
-    """Where and on what code one (resumed) segment of a run ran."""
-    commit, dirty = git_state()
-    from sb3_mwm.common.precision import cpu_model, device_name
-
+    """Where and on what code one (resumed) segment of a run ran: a part of :func:`environment_record`."""
+    record = environment_record(str(model.device), None, model.policy.amp)
     return {
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "policy_steps": int(model.num_timesteps),
-        "git_commit": commit,
-        "git_dirty": dirty,
-        "device_name": device_name(str(model.device)),
-        "cpu_model": cpu_model(),
-        "amp": model.policy.amp,
-        "torch": importlib.metadata.version("torch"),
+        **{key: record[key] for key in ("git_commit", "git_dirty", "device_name", "cpu_model", "amp")},
+        "torch": record["versions"]["torch"],
     }
 
 
