@@ -44,6 +44,7 @@ from sb3_mwm.benchmarking import command_line, environment_record  # noqa: E402
 from sb3_mwm.common.config import MWMConfig, get_config  # noqa: E402
 from sb3_mwm.common.layers import Attention, _CPUHalfAttention  # noqa: E402
 from sb3_mwm.common.utils import tune_cpu_malloc  # noqa: E402
+from sb3_mwm.dreamerv2.networks import subpixel_weight  # noqa: E402
 
 PROBES = ("gemm", "attention", "deconv", "variants", "decoder")
 
@@ -136,18 +137,6 @@ def probe_attention(config: MWMConfig, repeats: int) -> list[dict]:
             flush=True,
         )
     return rows
-
-
-def subpixel_weight(weight: torch.Tensor) -> tuple[torch.Tensor, int]:
-    """A stride-2 transposed conv's (in, out, k, k) weight as a stride-1 conv's (4 out, in, s, s), s = ceil(k/2).
-
-    Output pixel 2m + p of the transposed conv sums input m - j times tap 2j + p: per parity p a
-    correlation with the flipped, parity-strided kernel, which a pixel shuffle interleaves.
-    """
-    cin, cout, k, _ = weight.shape
-    s = (k + 1) // 2
-    padded = F.pad(weight, (0, 2 * s - k, 0, 2 * s - k))
-    return padded.view(cin, cout, s, 2, s, 2).flip(2, 4).permute(1, 3, 5, 0, 2, 4).reshape(4 * cout, cin, s, s), s
 
 
 def probe_deconv(config: MWMConfig, repeats: int) -> list[dict]:

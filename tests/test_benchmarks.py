@@ -453,6 +453,25 @@ def test_throughput_matmul_shapes_and_products_flag(throughput):
         throughput.main(["--preset", "tiny", "--device", "cuda", "--products"])
 
 
+def test_cpu_probes_measure_each_candidate_against_what_runs(monkeypatch, tmp_path):
+    """The probes run at the tiny preset's shapes: the alternatives compute the same values as what
+    runs, and each is timed and recorded with the machine."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import cpu_probes
+
+    out = tmp_path / "probes.json"
+    probes = ["gemm", "attention", "deconv", "decoder"]
+    cpu_probes.main(["--preset", "tiny", "--probes", *probes, "--repeats", "1", "--rounds", "2", "--json", str(out)])
+    report = json.loads(out.read_text())
+    assert report["gemm_gflops"] and all(v > 0 for row in report["gemm_gflops"] for v in row["gflops"].values())
+    assert len(report["attention"]) == 4 and all(row["max_abs_difference"] < 1e-4 for row in report["attention"])
+    assert len(report["deconv"]) == 3 and all(row["max_abs_difference"] < 1e-4 for row in report["deconv"])
+    decoder = report["decoder"]
+    assert set(decoder["iteration_seconds_median"]) == {"subpixel", "transposed"}
+    assert all(len(v) == 2 for v in decoder["iteration_seconds"].values())
+    assert report["cpu_model"] and report["command"].startswith("python benchmarks/cpu_probes.py")
+
+
 @pytest.fixture
 def gpu_check(monkeypatch):
     """``benchmarks/gpu_check.py`` as a module."""
