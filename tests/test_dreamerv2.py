@@ -63,6 +63,8 @@ def test_subpixel_forward_is_the_transposed_conv(cin, cout, kernel, size):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     only_x = torch.autograd.grad(conv_transpose_subpixel(x, layer).sum(), x)[0]  # a partial mask
     torch.testing.assert_close(only_x, torch.autograd.grad(layer(x).sum(), x)[0])
+    for other in (nn.ConvTranspose2d(cin, cout, kernel, stride=2, bias=False), nn.ConvTranspose2d(cin, cout, 3)):
+        torch.testing.assert_close(conv_transpose_subpixel(x, other), other(x))  # falls back to the layer
 
 
 def test_decoder_with_and_without_the_subpixel_forward():

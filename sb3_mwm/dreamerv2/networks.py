@@ -105,8 +105,9 @@ def conv_transpose_subpixel(x: torch.Tensor, layer: nn.ConvTranspose2d) -> torch
     """``layer(x)`` for a stride-2, unpadded transposed conv: forward as one stride-1 conv and a pixel
     shuffle, backward as the transposed conv's own (:class:`_SubpixelConvTranspose`); casts as CPU
     autocast would."""
-    if layer.stride != (2, 2) or layer.padding != (0, 0) or layer.output_padding != (0, 0) or layer.groups != 1:
-        return layer(x)
+    plain = layer.padding == (0, 0) and layer.output_padding == (0, 0) and layer.dilation == (1, 1)
+    if layer.stride != (2, 2) or not plain or layer.groups != 1 or layer.bias is None:
+        return layer(x)  # the sub-pixel form below is written for the decoder's layers only
     weight, bias = layer.weight, layer.bias
     dtype = autocast_dtype(x.device.type)
     if dtype is not None:
