@@ -36,6 +36,7 @@ from functools import partial
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import throughput  # noqa: E402  (the benchmark's synthetic replay and model builder)
@@ -44,7 +45,7 @@ from sb3_mwm.benchmarking import command_line, environment_record  # noqa: E402
 from sb3_mwm.common.config import MWMConfig, get_config  # noqa: E402
 from sb3_mwm.common.layers import Attention, _CPUHalfAttention  # noqa: E402
 from sb3_mwm.common.utils import tune_cpu_malloc  # noqa: E402
-from sb3_mwm.dreamerv2.networks import subpixel_weight  # noqa: E402
+from sb3_mwm.dreamerv2.networks import conv_transpose_subpixel, subpixel_weight  # noqa: E402
 
 PROBES = ("gemm", "attention", "deconv", "variants", "decoder")
 
@@ -144,16 +145,13 @@ def probe_deconv(config: MWMConfig, repeats: int) -> list[dict]:
     backward = torch.ops.aten.convolution_backward
     rows = []
     for cin, cout, k, size in ((4 * depth, 2 * depth, 5, 5), (2 * depth, depth, 6, 13), (depth, 3, 6, 30)):
-        weight, bias, x = torch.randn(cin, cout, k, k) * 0.05, torch.randn(cout), torch.randn(frames, cin, size, size)
+        layer = nn.ConvTranspose2d(cin, cout, k, stride=2).requires_grad_(False)
+        weight, bias, x = layer.weight, layer.bias, torch.randn(frames, cin, size, size)
         out = F.conv_transpose2d(x, weight, bias, stride=2)
         grad, (height, width) = torch.randn_like(out), out.shape[-2:]
+        subpixel = partial(conv_transpose_subpixel, x, layer)  # the decoder's forward, as it runs
         sub, s = subpixel_weight(weight)
-        sub_bias = bias.repeat_interleave(4)
-
-        def subpixel(x=x, sub=sub, sub_bias=sub_bias, s=s, height=height, width=width):
-            return F.pixel_shuffle(F.conv2d(x, sub, sub_bias, padding=s - 1), 2)[..., :height, :width].contiguous()
-
-        sub_out = F.conv2d(x, sub, sub_bias, padding=s - 1)
+        sub_out = F.conv2d(x, sub, bias.repeat_interleave(4), padding=s - 1)
         pad = (0, 2 * sub_out.shape[-1] - width, 0, 2 * sub_out.shape[-2] - height)
         sub_grad = F.pixel_unshuffle(F.pad(grad, pad), 2)
         native = ([cout], [2, 2], [0, 0], [1, 1], True, [0, 0], 1)
@@ -177,16 +175,24 @@ def probe_deconv(config: MWMConfig, repeats: int) -> list[dict]:
     return rows
 
 
+def _build(algo: str, preset: str, compile: bool = False):
+    """An fp32 agent on CPU with the throughput benchmark's synthetic replay (20 episodes of 200 steps)."""
+    args = argparse.Namespace(
+        preset=preset,
+        device="cpu",
+        episodes=20,
+        episode_length=200,
+        no_tune_malloc=False,
+        compile=compile,
+        compile_mode="default",
+    )
+    return throughput.build(algo, "none", args)
+
+
 def probe_variants(preset: str, rounds: int) -> dict:
     """Interleaved MWM iterations: eager, eager with denormals flushed, compiled; and chunked feature passes."""
 
-    class Args:
-        device, episodes, episode_length, no_tune_malloc, compile_mode = "cpu", 20, 200, False, "default"
-
-    Args.preset = preset
-    eager_args, compiled_args = Args(), Args()
-    eager_args.compile, compiled_args.compile = False, True
-    eager, compiled = throughput.build("mwm", "none", eager_args), throughput.build("mwm", "none", compiled_args)
+    eager, compiled = _build("mwm", preset), _build("mwm", preset, compile=True)
     start = time.perf_counter()
     compiled._train_iteration(defaultdict(float))
     compile_seconds = time.perf_counter() - start
@@ -229,11 +235,7 @@ def probe_variants(preset: str, rounds: int) -> dict:
 def probe_decoder(preset: str, rounds: int) -> dict:
     """Interleaved DreamerV2 iterations (and the decoder alone) with and without the sub-pixel forward."""
 
-    class Args:
-        device, episodes, episode_length, no_tune_malloc, compile, compile_mode = "cpu", 20, 200, False, False, None
-
-    Args.preset = preset
-    model = throughput.build("dreamerv2", "none", Args())
+    model = _build("dreamerv2", preset)
     decoder, config = model.policy.world_model.decoder, model.config
     feature = torch.randn(config.batch_size * config.batch_length, config.feature_size)
     target = torch.rand(len(feature), 3, 64, 64) - 0.5
@@ -289,10 +291,7 @@ def main(argv=None) -> None:
         report["decoder"] = probe_decoder(args.preset, args.rounds)
     report.update(environment_record("cpu", args.preset, "none"))
     report["command"] = command_line("benchmarks/cpu_probes.py", argv)
-    if args.json:
-        pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        pathlib.Path(args.json).write_text(json.dumps(report, indent=1))
-        print(f"Wrote {args.json}")
+    throughput.write_report(args.json, report)
 
 
 if __name__ == "__main__":

@@ -424,6 +424,14 @@ def _print_table(report: dict, args) -> None:
         print(f"{algo}: {hours:.1f} h of updates per 500K env steps (paper, MWM on a GPU: 5.5 h in all)")
 
 
+def write_report(path: str | None, report: dict) -> None:
+    """The report as JSON at ``path`` (its folder made), if a path was given."""
+    if path:
+        pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+        pathlib.Path(path).write_text(json.dumps(report, indent=1))
+        print(f"Wrote {path}")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", nargs="+", default=["mwm", "dreamerv2"], choices=["mwm", "dreamerv2"])
@@ -490,10 +498,7 @@ def main(argv=None) -> None:
             for amp, speedups in report["speedup_over_fp32"].items():
                 print(f"{amp} over fp32: " + ", ".join(f"{algo} {x:.2f}x" for algo, x in speedups.items()))
     report["command"] = command_line("benchmarks/throughput.py", argv)
-    if args.json:
-        pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        pathlib.Path(args.json).write_text(json.dumps(report, indent=1))
-        print(f"Wrote {args.json}")
+    write_report(args.json, report)
 
 
 if __name__ == "__main__":

@@ -374,11 +374,13 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     kwargs = {"fast_render": spec.fast_render} if spec.env_id.startswith(("MetaWorld", "DMC")) else {}
     env = gym.make(spec.env_id, **kwargs, **spec.env_kwargs)
     checkpoint, replay = folder / "checkpoint.zip", folder / "replay"
+    env_seed = None  # the training env's seed of a resumed segment
     if checkpoint.exists() and (replay / "meta.json").exists() and result is not None:
         model = algorithm.load(checkpoint, env=env, device=spec.device)
         model.load_replay_buffer(replay)
         # A fresh env: a goal sequence of this run's own, new for the step the checkpoint was taken at.
-        model.env.seed(resume_env_seed(spec.seed, model.num_timesteps))
+        env_seed = resume_env_seed(spec.seed, model.num_timesteps)
+        model.env.seed(env_seed)
     else:
         # A replay sized to the run's budget, not the default 2M steps (a 50K-env-step run needs 25K).
         overrides = {"buffer_size": spec.eval_points()[-1] + 1000, **spec.overrides}
@@ -407,8 +409,8 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             "segments": [],
         }
     result.setdefault("segments", []).append(_segment_record(model))
-    if model.num_timesteps:
-        result["segments"][-1]["env_seed"] = resume_env_seed(spec.seed, model.num_timesteps)
+    if env_seed is not None:
+        result["segments"][-1]["env_seed"] = env_seed
     # Training metrics as CSV, one file per resumed segment (SB3's CSV writer truncates an existing file).
     from stable_baselines3.common.logger import configure
 
