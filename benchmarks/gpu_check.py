@@ -53,8 +53,10 @@ options = dict(compile=True, compile_mode=compile_mode) if compile_mode != "none
 storage = "device" if device.startswith("cuda") else "memory"
 
 for algorithm in (MWM, DreamerV2):
+    # The preset's 100 AE-initialisation / pretraining updates at the default 600 steps, steps / 6 below it.
+    start_updates = {"ae_init_updates" if algorithm is MWM else "pretrain_updates": max(1, min(100, steps // 6))}
     model = algorithm(PixelPointMass(), preset="tiny", seed=0, device=device, amp=amp, replay_storage=storage,
-                      learning_starts=steps // 2, **options)
+                      learning_starts=steps // 2, **start_updates, **options)
     start = time.perf_counter()
     model.learn(steps)
     seconds = time.perf_counter() - start

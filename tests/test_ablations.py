@@ -123,9 +123,9 @@ def test_dreamerv2_with_vit():
     assert policy.world_model.decoder(torch.randn(2, 4, config.feature_size)).shape == (2, 4, 3, 64, 64)
     post, metrics = policy.world_model_update(batch)
     assert np.isfinite(metrics["reconstruction_loss"].item())
-    model = DreamerV2(PixelPointMass(episode_length=20), dreamer_encoder="vit", seed=0, **FAST)
+    model = DreamerV2(PixelPointMass(episode_length=20), dreamer_encoder="vit", seed=0, pretrain_updates=2, **FAST)
     model.learn(60)
-    assert model.n_model_updates > 0
+    assert model.n_pretrain_updates == 2 and model.n_model_updates > 2
     assert DreamerV2("MetaWorldPush-v2", dreamer_encoder="vit", _init_setup_model=False).config.dreamer_encoder == "vit"
 
 

@@ -63,7 +63,8 @@ def test_reconstruction_grid_rows():
 @pytest.mark.parametrize("algo", [MWM, DreamerV2], ids=["mwm", "dreamerv2"])
 def test_images_logged_during_training(algo):
     capture = Capture()
-    model = algo(PixelPointMass(episode_length=20), log_images_every=2, seed=0, **FAST)
+    fast = {**FAST, "pretrain_updates": 2} if algo is DreamerV2 else FAST  # DreamerV2 pretrains 100 by default
+    model = algo(PixelPointMass(episode_length=20), log_images_every=2, seed=0, **fast)
     model.set_logger(Logger(None, [capture]))
     model.learn(60, log_interval=1)  # values reach the outputs when the logger dumps, at episode ends
     video = capture.values["images/open_loop"]
@@ -123,6 +124,8 @@ def test_cli_train_eval_video_end_to_end(tmp_path, capsys):
                 str(tmp_path / "dv2"),
                 "--no-progress",
                 *settings,
+                "-c",
+                "pretrain_updates=2",
             ]
         )
         == 0
