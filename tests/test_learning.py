@@ -4,11 +4,11 @@ MWM also learns it with bf16 autocast (one seed) where the CPU runs bf16 nativel
 must not cost the learning.
 
 A run passes when its greedy policy, evaluated every ``CHECK_EVERY`` policy steps from ``FIRST_CHECK``
-and after its last update, beats the bar on ten fixed episodes; it stops at its first pass. The
-evaluations run on an env of their own under a forked torch RNG, so a run's training is the same
-update for update as without them (the test at 3 000 steps whatever happened, as it was before,
-reaches the same last policy). Most runs pass well before 3 000 steps: DreamerV2 at 1 250-1 500,
-MWM at 2 250 (fp32, seeds 0 and 1, measured on an Intel Xeon Skylake), which halves the test's time.
+and after its last update, beats the bar on ten fixed episodes (the random baseline's); it stops at
+its first pass. The evaluations run on an env of their own under a forked torch RNG, so training is
+update for update what it is without them: a run that never passes is judged on the same 3 000-step
+policy as before the checks. On an Intel Xeon Skylake (fp32) DreamerV2 passed at 1 250 / 1 500 steps
+and MWM at 2 250 / 2 250, and the test took 628 s instead of 1 162 s.
 """
 
 import multiprocessing as mp
