@@ -928,6 +928,42 @@ def aggregate_table(ours: dict, paper: dict | None = None) -> list[str]:
     return lines
 
 
+_METHOD_NAMES = {"mwm": "MWM", "dreamerv2": "DreamerV2"}
+
+
+def aggregate_statement(ours: dict, paper: dict | None = None, first: str = "mwm", second: str = "dreamerv2") -> str:
+    """The comparison at the last shared step in one sentence, ours then the paper's on the same tasks:
+    each method's IQM and P(first > second) with their 95 % CIs, and which is ahead. A method is called
+    ahead only where the CI of P(improvement) excludes 0.5 (Agarwal et al. 2021); otherwise the two are
+    not separated. Empty where either method has no aggregate."""
+    names = [_METHOD_NAMES.get(m, m) for m in (first, second)]
+
+    def clause(agg: dict) -> str:
+        i, p = len(agg["steps"]) - 1, agg["improvement"][f"{first} > {second}"]
+        a, b = (_ci_cell(agg["methods"][m]["iqm"][i], agg["methods"][m]["iqm_ci"][i]) for m in (first, second))
+        low, high = p["ci"][i]
+        verdict = f"{names[0]} ahead" if low > 0.5 else f"{names[1]} ahead" if high < 0.5 else "not separated"
+        because = "its CI excludes 0.5" if verdict != "not separated" else "its CI includes 0.5"
+        probability = _ci_cell(p["value"][i], p["ci"][i])
+        return (
+            f"{names[0]} IQM {a} vs {names[1]} {b}, P({names[0]} > {names[1]}) = {probability}: {verdict} ({because})"
+        )
+
+    def has_both(agg: dict | None) -> bool:
+        return bool(agg and agg.get("steps")) and {first, second} <= set(agg["methods"])
+
+    if not has_both(ours):
+        return ""
+    step = ours["steps"][-1]
+    statement = (
+        f"At {_budget_label(step)} env steps over {len(ours['tasks'])} task(s) × {ours['runs_per_task']} "
+        f"seed(s): {clause(ours)}."
+    )
+    if has_both(paper) and paper["steps"][-1] == step:
+        statement += f" The paper on the same tasks ({paper['runs_per_task']} seeds): {clause(paper)}."
+    return statement
+
+
 def plot_aggregate(ours: dict, paper: dict | None, path) -> None:
     """IQM curves of each method with their 95 % CI bands, ours solid and the paper's dashed."""
     import matplotlib
@@ -958,13 +994,15 @@ def plot_aggregate(ours: dict, paper: dict | None, path) -> None:
 
 
 def write_aggregate(results: list[dict], out, reference: list[dict] | None = None, reps: int = AGGREGATE_REPS) -> str:
-    """aggregate.json, aggregate.md and aggregate.png for Meta-World success rates; returns the Markdown."""
+    """aggregate.json, aggregate.md and aggregate.png for Meta-World success rates (the table and
+    :func:`aggregate_statement`); returns the Markdown."""
     out = pathlib.Path(out)
     ours = aggregate(results, reps=reps)
     reference = load_reference() if reference is None else reference
     paper = paper_aggregate(reference, ours["tasks"], ours["steps"], reps=reps) if ours["steps"] else None
-    markdown = "\n".join(aggregate_table(ours, paper)) + "\n"
-    _write_json(out / "aggregate.json", {"ours": ours, "paper": paper})
+    statement = aggregate_statement(ours, paper)
+    markdown = "\n".join(aggregate_table(ours, paper) + (["", statement] if statement else [])) + "\n"
+    _write_json(out / "aggregate.json", {"ours": ours, "paper": paper, "statement": statement})
     (out / "aggregate.md").write_text(markdown)
     if ours["steps"]:
         plot_aggregate(ours, paper, out / "aggregate.png")

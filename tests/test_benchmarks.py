@@ -616,7 +616,13 @@ def _records(values: dict[tuple[str, str, int], list[float]], steps=(10_000, 30_
 def test_aggregate_gives_rliables_estimators_with_stratified_bootstrap_cis():
     import numpy as np
 
-    from sb3_mwm.benchmarking import aggregate, iqm, probability_of_improvement, stratified_resamples
+    from sb3_mwm.benchmarking import (
+        aggregate,
+        aggregate_statement,
+        iqm,
+        probability_of_improvement,
+        stratified_resamples,
+    )
 
     rng = np.random.default_rng(0)
     x, y = rng.random((5, 4)), rng.random((5, 4))
@@ -644,6 +650,21 @@ def test_aggregate_gives_rliables_estimators_with_stratified_bootstrap_cis():
     assert np.isclose(out["methods"]["mwm"]["iqm"][1], 0.8) and out["methods"]["mwm"]["iqm_ci"][1] == [0.8, 0.8]
     low, high = out["methods"]["mwm"]["mean_ci"][0]
     assert low < out["methods"]["mwm"]["mean"][0] < high  # seeds differ at 10K: a CI of some width
+    # The sentence the README states, at the last step: "ahead" only where P(improvement)'s CI excludes 0.5.
+    assert aggregate_statement(out) == (
+        "At 50K env steps over 3 task(s) × 3 seed(s): MWM IQM 0.90 [0.90, 0.90] vs DreamerV2 0.20 [0.20, 0.20], "
+        "P(MWM > DreamerV2) = 1.00 [1.00, 1.00]: MWM ahead (its CI excludes 0.5)."
+    )
+    assert aggregate_statement(out, first="dreamerv2", second="mwm").endswith(
+        "= 0.00 [0.00, 0.00]: MWM ahead (its CI excludes 0.5)."
+    )
+    tied = aggregate(
+        _records({(m, t, s): [0.1 * s, 0.5, 0.2 * s] for m in ("mwm", "dreamerv2") for t in "ab" for s in range(3)}),
+        reps=500,
+    )
+    assert tied["improvement"]["mwm > dreamerv2"]["value"][-1] == 0.5
+    assert aggregate_statement(tied).endswith(": not separated (its CI includes 0.5).")
+    assert aggregate_statement(aggregate(_records({("mwm", "a", 0): [0.5, 0.5, 0.5]}), reps=10)) == ""
 
 
 def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
@@ -665,6 +686,10 @@ def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
     assert "| 30K | ours |" in markdown and "| 30K | paper |" in markdown and "P(mwm > dreamerv2)" in markdown
     saved = json.loads((tmp_path / "aggregate.json").read_text())
     assert saved["ours"]["runs_per_task"] == 2 and saved["paper"]["runs_per_task"] == 5
+    assert markdown.splitlines()[-1] == saved["statement"] and saved["statement"].startswith(
+        "At 30K env steps over 1 task"
+    )
+    assert "The paper on the same tasks (5 seeds): MWM IQM" in saved["statement"]
     assert (tmp_path / "aggregate.png").stat().st_size > 5_000
 
 
