@@ -2,7 +2,8 @@
 # The fair comparison's runs (MWM small against the like-for-like DreamerV2 small), resumable: one queue per
 # algorithm, pinned to one core with one torch thread, seed by seed over the tasks, 50K env steps, 10
 # episodes every 10K. A killed queue restarted with the same OUT resumes each run from its last checkpoint (taken at
-# every evaluation point and every 20 minutes between them: a session's end loses at most 20 minutes).
+# every evaluation point and at every piece of 250 policy steps between them, ~5 minutes of a `small` run on one
+# fp32 core: a session's end loses at most that; a checkpoint takes ~1 s).
 #
 # With the project's venv active (. .venv/bin/activate):
 #   nohup bash benchmarks/fair_cpu.sh mwm 0 /work/runs/fair > fair_mwm.log 2>&1 &
@@ -22,7 +23,7 @@ export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=1
 run() {  # task, seed
   taskset -c "$core" python benchmarks/metaworld50.py --algo "$algo" --preset small --tasks "$1" --seeds "$2" \
     --budget-scale 0.1 --eval-every 10000 --fast-render --threads 1 --workers 1 --checkpoint-every 1 \
-    --checkpoint-minutes 20 \
+    --checkpoint-minutes 4 \
     --poll 300 --out "$out" || exit 1
 }
 for seed in 0 1 2; do
