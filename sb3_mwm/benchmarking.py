@@ -420,11 +420,24 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     # process corrupt frames upstream); the next learn() resets it and starts a new replay episode.
     eval_env = model.env.envs[0].unwrapped
     start, new_points = time.time(), 0
+
+    def write_progress() -> None:
+        """result.json and progress.json as they stand, beside every checkpoint: a segment that is killed
+        after a checkpoint between two points is still in the record of the run that resumes from it."""
+        nonlocal start
+        result["seconds"] = result.get("seconds", 0.0) + time.time() - start
+        start = time.time()
+        _write_json(folder / "result.json", result)
+        _write_json(
+            folder / "progress.json",
+            {"policy_steps": model.num_timesteps, "total": spec.eval_points()[-1], "seconds": result["seconds"]},
+        )
+
     for point in spec.eval_points():
         if point * spec.action_repeat in result["steps"]:
             continue
         if model.num_timesteps < point:
-            _learn_until(model, point, spec)
+            _learn_until(model, point, spec, after_checkpoint=write_progress)
         index = len(result["steps"])
         seeds = eval_episode_seeds(spec.seed, index, spec.eval_episodes)
         success, episode_return = _evaluate(model, eval_env, seeds, spec.eval_protocol)
@@ -442,13 +455,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         if last or len(result["steps"]) % spec.checkpoint_every == 0 or (max_points and new_points >= max_points):
             _checkpoint(model, folder)
         result["finished"] = last
-        result["seconds"] = result.get("seconds", 0.0) + time.time() - start
-        start = time.time()
-        _write_json(folder / "result.json", result)
-        _write_json(
-            folder / "progress.json",
-            {"policy_steps": model.num_timesteps, "total": spec.eval_points()[-1], "seconds": result["seconds"]},
-        )
+        write_progress()
         if max_points and new_points >= max_points and not last:
             break
     if result["finished"]:
@@ -457,8 +464,9 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     return result
 
 
-def _learn_until(model, point: int, spec: RunSpec) -> None:
-    """Train to ``point`` policy steps, checkpointing every ``spec.checkpoint_minutes`` (if set) between pieces."""
+def _learn_until(model, point: int, spec: RunSpec, after_checkpoint=None) -> None:
+    """Train to ``point`` policy steps, checkpointing every ``spec.checkpoint_minutes`` (if set) between pieces
+    and calling ``after_checkpoint()`` after each of those checkpoints."""
     chunk = spec.chunk_steps if spec.checkpoint_minutes else point  # without timed checkpoints: one piece
     last = time.time()
     while model.num_timesteps < point:
@@ -469,6 +477,8 @@ def _learn_until(model, point: int, spec: RunSpec) -> None:
             and time.time() - last >= 60 * spec.checkpoint_minutes
         ):
             _checkpoint(model, spec.folder)
+            if after_checkpoint is not None:
+                after_checkpoint()
             last = time.time()
 
 

@@ -697,21 +697,30 @@ def test_timed_checkpoints_between_points_and_a_resume_from_one(tmp_path, monkey
     import sb3_mwm.benchmarking as benchmarking
 
     spec = _tiny_reach_spec(tmp_path, seed=3, checkpoint_minutes=1e-9, chunk_steps=25)
-    taken = []
+    taken, kill_at = [], [200]
     checkpoint = benchmarking._checkpoint
 
     def record(model, folder):
+        if model.num_timesteps >= kill_at[0]:  # killed between the two points, before this checkpoint
+            raise KeyboardInterrupt
         taken.append(model.num_timesteps)
         checkpoint(model, folder)
-        if model.num_timesteps > 150:  # a checkpoint between the two points: stop there, as a killed job would
-            raise KeyboardInterrupt
 
     monkeypatch.setattr(benchmarking, "_checkpoint", record)
     with pytest.raises(KeyboardInterrupt):
         run_one(spec)
     assert taken == [25, 50, 75, 100, 125, 150, 175]  # after every 25-step piece, and at the 300-env-step point
+    progress = json.loads((spec.folder / "progress.json").read_text())
+    assert progress["policy_steps"] == 175 and benchmarking.read_result(spec)["steps"] == [300]
+    # Resumed from the checkpoint between the points, and killed again before the next point.
+    kill_at[0] = 225
+    with pytest.raises(KeyboardInterrupt):
+        run_one(spec)
+    assert taken[-1] == 200
     monkeypatch.setattr(benchmarking, "_checkpoint", checkpoint)
-    final = run_one(spec)  # resumes from the checkpoint between the points
+    final = run_one(spec)
     assert final["finished"] and final["steps"] == [300, 500]
-    assert [s["policy_steps"] for s in final["segments"]] == [0, 175]
+    # Every segment that trained is in the record, the one killed before reaching a point too.
+    assert [s["policy_steps"] for s in final["segments"]] == [0, 175, 200]
     assert final["segments"][1]["env_seed"] == benchmarking.resume_env_seed(3, 175)
+    assert final["segments"][2]["env_seed"] == benchmarking.resume_env_seed(3, 200)
