@@ -5,6 +5,7 @@
     python benchmarks/metaworld50.py --tasks reach push --seeds 0 --budget-scale 0.01 --preset tiny
     python benchmarks/metaworld50.py --launcher ray --ray-address auto --device cuda
     python benchmarks/metaworld50.py --summary-only --out benchmarks/results/learning_cpu   # tables from results
+    python benchmarks/metaworld50.py --summary-only --collect /work/runs/fair --out benchmarks/results/fair_cpu
 
 Each (task, seed) run trains for the paper's budget (500K / 1M / 2M / 3M env steps), evaluates every
 20K env steps with 10 deterministic episodes (success = success at any step), checkpoints, and resumes
@@ -22,6 +23,7 @@ from sb3_mwm.benchmarking import (
     add_metaworld_arguments,
     add_run_arguments,
     budget_groups,
+    collect_runs,
     command_line,
     headline,
     load_reference,
@@ -50,6 +52,12 @@ def parse_args(argv=None):
     parser.add_argument(
         "--summary-only", action="store_true", help="summarise the runs/*/result.json already in --out; no training"
     )
+    parser.add_argument(
+        "--collect",
+        metavar="FOLDER",
+        help="with --summary-only: first copy FOLDER/runs/*/result.json and each run's merged training log "
+        "(training_log.csv) into --out/runs",
+    )
     return parser.parse_args(argv)
 
 
@@ -73,6 +81,8 @@ def main(argv=None) -> None:
         print_reference()
         return
     if args.summary_only:
+        if args.collect:
+            print(f"Collected {len(collect_runs(args.collect, args.out))} runs from {args.collect}/runs")
         results = [json.loads(path.read_text()) for path in sorted(pathlib.Path(args.out).glob("runs/*/result.json"))]
         if not results:
             raise SystemExit(f"no runs/*/result.json under {args.out}")

@@ -324,6 +324,46 @@ def read_result(spec: RunSpec) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def training_log(run_folder: str | os.PathLike) -> tuple[list[str], list[dict[str, str]]]:
+    """The training metrics of all of a run's segments (``logs/segment<k>/progress.csv``) as one table:
+    its columns and rows in step order. Rows that a later segment made again (it resumed from a checkpoint
+    taken before them, after its predecessor was killed) are the later segment's."""
+    import csv
+
+    paths = sorted(pathlib.Path(run_folder).glob("logs/segment*/progress.csv"), key=lambda p: int(p.parent.name[7:]))
+    columns: list[str] = []
+    rows: list[dict[str, str]] = []
+    for path in paths:
+        with open(path, newline="") as file:
+            reader = csv.DictReader(file)
+            segment = list(reader)
+            columns += [name for name in reader.fieldnames or [] if name not in columns]
+        if segment:
+            first = float(segment[0]["time/total_timesteps"])
+            rows = [row for row in rows if float(row["time/total_timesteps"]) < first] + segment
+    return columns, rows
+
+
+def collect_runs(source: str | os.PathLike, out: str | os.PathLike) -> list[str]:
+    """Copy each run's ``result.json`` under ``source/runs`` into ``out/runs/<run>/`` with its merged
+    :func:`training_log` as ``training_log.csv`` (the small part of a run, to commit); returns the runs."""
+    import csv
+
+    names = []
+    for result in sorted(pathlib.Path(source).glob("runs/*/result.json")):
+        target = pathlib.Path(out) / "runs" / result.parent.name
+        target.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(result, target / "result.json")
+        columns, rows = training_log(result.parent)
+        if rows:
+            with open(target / "training_log.csv", "w", newline="") as file:
+                writer = csv.DictWriter(file, columns, restval="")
+                writer.writeheader()
+                writer.writerows(rows)
+        names.append(result.parent.name)
+    return names
+
+
 def _evaluate(model, env, seeds: list[int], protocol: str) -> tuple[float, float]:
     from sb3_mwm.common.visuals import rollout
 

@@ -724,3 +724,34 @@ def test_timed_checkpoints_between_points_and_a_resume_from_one(tmp_path, monkey
     assert [s["policy_steps"] for s in final["segments"]] == [0, 175, 200]
     assert final["segments"][1]["env_seed"] == benchmarking.resume_env_seed(3, 175)
     assert final["segments"][2]["env_seed"] == benchmarking.resume_env_seed(3, 200)
+
+
+def test_collect_merges_the_segments_training_logs_and_copies_results(tmp_path):
+    import csv
+
+    from sb3_mwm.benchmarking import collect_runs, training_log
+
+    run = tmp_path / "src" / "runs" / "mwm_metaworld_reach_seed0"
+    segments = {  # segment 1 was killed after its 3 000 row; segment 2 resumed from the 2 500 checkpoint
+        0: [{"time/total_timesteps": "1000", "rollout/success_rate": "0.0"}, {"time/total_timesteps": "2000"}],
+        1: [],  # killed before its first row
+        2: [{"time/total_timesteps": "3000", "train/kl": "0.5"}],
+        3: [{"time/total_timesteps": "3000", "train/kl": "0.4"}, {"time/total_timesteps": "4000", "train/kl": "0.3"}],
+    }
+    for k, rows in segments.items():
+        (run / "logs" / f"segment{k}").mkdir(parents=True)
+        with open(run / "logs" / f"segment{k}" / "progress.csv", "w", newline="") as file:
+            names = sorted({name for row in rows for name in row})
+            writer = csv.DictWriter(file, names)
+            if names:
+                writer.writeheader()
+            writer.writerows(rows)
+    (run / "result.json").write_text(json.dumps({"task": "metaworld_reach", "steps": [2000]}))
+    columns, rows = training_log(run)
+    assert [row["time/total_timesteps"] for row in rows] == ["1000", "2000", "3000", "4000"]
+    assert rows[2]["train/kl"] == "0.4" and set(columns) == {"time/total_timesteps", "rollout/success_rate", "train/kl"}
+    assert collect_runs(tmp_path / "src", tmp_path / "out") == ["mwm_metaworld_reach_seed0"]
+    copied = tmp_path / "out" / "runs" / "mwm_metaworld_reach_seed0"
+    assert json.loads((copied / "result.json").read_text())["steps"] == [2000]
+    with open(copied / "training_log.csv", newline="") as file:
+        assert [row["train/kl"] for row in csv.DictReader(file)] == ["", "", "0.4", "0.3"]
