@@ -8,6 +8,7 @@ last checkpoint and a finished one is skipped.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import importlib.metadata
 import itertools
@@ -328,8 +329,6 @@ def training_log(run_folder: str | os.PathLike) -> tuple[list[str], list[dict[st
     """The training metrics of all of a run's segments (``logs/segment<k>/progress.csv``) as one table:
     its columns and rows in step order. Rows that a later segment made again (it resumed from a checkpoint
     taken before them, after its predecessor was killed) are the later segment's."""
-    import csv
-
     paths = sorted(pathlib.Path(run_folder).glob("logs/segment*/progress.csv"), key=lambda p: int(p.parent.name[7:]))
     columns: list[str] = []
     rows: list[dict[str, str]] = []
@@ -347,8 +346,6 @@ def training_log(run_folder: str | os.PathLike) -> tuple[list[str], list[dict[st
 def collect_runs(source: str | os.PathLike, out: str | os.PathLike) -> list[str]:
     """Copy each run's ``result.json`` under ``source/runs`` into ``out/runs/<run>/`` with its merged
     :func:`training_log` as ``training_log.csv`` (the small part of a run, to commit); returns the runs."""
-    import csv
-
     names = []
     for result in sorted(pathlib.Path(source).glob("runs/*/result.json")):
         target = pathlib.Path(out) / "runs" / result.parent.name

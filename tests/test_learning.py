@@ -26,28 +26,17 @@ EPISODE_SEEDS = range(1000, 1010)
 BAR = 0.6  # of the random policy's return: returns are minus the distance to the goal, random ~ -35, perfect ~ -5
 
 
-def _mean_return(env, seeds, act) -> float:
-    """The mean return of ``act(obs, first) -> action`` over one episode per reset seed."""
-    returns = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        total, done, first = 0.0, False, True
+def _random_return(env, seed: int) -> float:
+    """The uniform random policy's mean return on the fixed episodes."""
+    rng, returns = np.random.default_rng(seed), []
+    for episode_seed in EPISODE_SEEDS:
+        env.reset(seed=episode_seed)
+        total, done = 0.0, False
         while not done:
-            obs, reward, terminated, truncated, _ = env.step(act(obs, first))
-            total, done, first = total + reward, terminated or truncated, False
+            _, reward, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2))
+            total, done = total + reward, terminated or truncated
         returns.append(total)
     return float(np.mean(returns))
-
-
-def _greedy_return(model, env) -> float:
-    """The deterministic policy's mean return on the fixed episodes, its RSSM state carried along each."""
-    state = [None]
-
-    def act(obs, first):
-        action, state[0] = model.predict(obs, None if first else state[0], deterministic=True)
-        return action
-
-    return _mean_return(env, EPISODE_SEEDS, act)
 
 
 def _train_until_learned(job: tuple[str, int, str]) -> dict:
@@ -59,15 +48,17 @@ def _train_until_learned(job: tuple[str, int, str]) -> dict:
     from stable_baselines3.common.callbacks import BaseCallback
 
     import sb3_mwm
+    from sb3_mwm.common.visuals import rollout
     from tests.pointmass import PixelPointMass
 
-    rng = np.random.default_rng(seed)
-    random = _mean_return(PixelPointMass(), EPISODE_SEEDS, lambda obs, first: rng.uniform(-1, 1, 2))
+    random = _random_return(PixelPointMass(), seed)
     eval_env, checks = PixelPointMass(), {}
 
     def check(model, step: int) -> bool:
-        with torch.random.fork_rng():  # evaluating draws nothing from the training's random stream
-            checks[step] = _greedy_return(model, eval_env)
+        # The greedy policy on the fixed episodes (its RSSM state carried); rollout forks torch's generator,
+        # so evaluating draws nothing from the training's random stream.
+        episodes = rollout(model, eval_env, episodes=len(EPISODE_SEEDS), seed=EPISODE_SEEDS[0])
+        checks[step] = float(np.mean([episode["return"] for episode in episodes]))
         return checks[step] > BAR * random
 
     class StopWhenLearned(BaseCallback):
