@@ -674,7 +674,7 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
             else ""
         ),
         f"Ours: preset {_distinct(results, 'preset')}, device {_distinct(results, 'device_name')}, "
-        f"commit {_distinct(results, 'git_commit', 7)}, versions {json.dumps(record.get('versions', {}))}.",
+        f"commit {_commits(results)}, versions {json.dumps(record.get('versions', {}))}.",
         "",
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
@@ -683,6 +683,9 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
         "| " + " | ".join([str(r[0])] + ["—" if np.isnan(v) else f"{v:.3f}" for v in r[1:]]) + " |" for r in table_rows
     ]
     lines += ["", *points_table(results, reference if metric == "success_rates" else [], metric)]
+    if metric == "success_rates" and any(r.get("returns") for r in results):
+        # Success stays 0 until a policy finishes the task; the return says whether it is getting closer.
+        lines += ["", *points_table(results, [], "returns")]
     if metric == "success_rates":
         lines += ["", *write_aggregate(results, out, reference).splitlines()]
     markdown = "\n".join(lines) + "\n"
@@ -694,6 +697,17 @@ def summarize(results: list[dict], out: str | os.PathLike, metric: str = "succes
 def _distinct(results: list[dict], key: str, chars: int | None = None) -> str:
     """The distinct values of ``key`` (each cut to ``chars``), in order of first appearance, joined by " / "."""
     return " / ".join(dict.fromkeys(str(r.get(key))[:chars] for r in results)) or "None"
+
+
+def _commits(results: list[dict]) -> str:
+    """The distinct commits (7 characters) the runs were trained on, every resumed segment's included, in
+    order of first appearance, each marked where its work tree had uncommitted changes."""
+    seen: dict[str, bool] = {}
+    for record in results:
+        for part in record.get("segments") or [record]:
+            commit = str(part.get("git_commit"))[:7]
+            seen[commit] = seen.get(commit, False) or bool(part.get("git_dirty"))
+    return " / ".join(f"{c} (uncommitted changes)" if dirty else c for c, dirty in seen.items()) or "None"
 
 
 def task_last_steps(results: list[dict]) -> dict[str, int]:
@@ -733,11 +747,17 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
             by_key[record["task"], record["method"]].append(record)
     steps = sorted({step for runs in by_key.values() for r in runs for step in r["steps"]})
     shown = steps if len(steps) <= 10 else steps[-5:]
+    digits = ".2f" if metric == "success_rates" else ".0f"  # rates in [0, 1]; returns in the hundreds
     header = ["task", "method", "seeds", *(_budget_label(step) for step in shown)]
     header += ["paper MWM", "paper DreamerV2", "minutes per run", "precision"]
     lines = [
-        f"{'Success rate' if metric == 'success_rates' else 'Return'} at each evaluation point: mean over seeds "
-        "(each seed's value); the paper's columns are its mean over seeds at our last point.",
+        f"{'Success rate' if metric == 'success_rates' else 'Episode return'} at each evaluation point: mean over "
+        "seeds (each seed's value); "
+        + (
+            "the paper's columns are its mean over seeds at our last point."
+            if reference
+            else "no paper columns for this metric."
+        ),
         "",
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
@@ -747,7 +767,8 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
         cells = [key_task(task) if task.startswith("metaworld_") else task, method, str(len(runs))]
         for step in shown:
             values = [r[metric][r["steps"].index(step)] for r in runs if step in r["steps"]]
-            cells.append(f"{np.mean(values):.2f} ({' / '.join(f'{v:.2f}' for v in values)})" if values else "—")
+            seeds = " / ".join(f"{v:{digits}}" for v in values)
+            cells.append(f"{np.mean(values):{digits}} ({seeds})" if values else "—")
         last = max(step for r in runs for step in r["steps"])
         for paper_method in ("mwm", "dreamerv2"):
             values = [
@@ -755,7 +776,7 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
                 for r in reference
                 if r["task"] == task and r["method"] == paper_method and last in r["steps"]
             ]
-            cells.append(f"{np.mean(values):.2f}" if values else "—")
+            cells.append(f"{np.mean(values):{digits}}" if values else "—")
         cells.append(" / ".join(f"{r.get('seconds', float('nan')) / 60:.0f}" for r in runs))
         cells.append(" / ".join(sorted({str(r.get("amp")) for r in runs})))
         lines.append("| " + " | ".join(cells) + " |")

@@ -152,6 +152,12 @@ def test_summary_means_compare_methods_on_the_same_tasks(tmp_path):
     assert overall == [float(v) for v in rows["metaworld_window_close"].split(",")] and overall[:2] == [0.2, 0.4]
     assert "| metaworld_reach | — | 0.100 |" in markdown  # no DreamerV2 run: a dash, not "nan"
     assert "commit aaaaaaa / bbbbbbb" in markdown
+    # A resumed run names every segment's commit, marked where its work tree had uncommitted changes.
+    runs[0]["segments"] = [{"git_commit": "a" * 40, "git_dirty": False}, {"git_commit": "c" * 40, "git_dirty": True}]
+    assert "commit aaaaaaa / ccccccc (uncommitted changes) / bbbbbbb," in summarize(runs, tmp_path)
+    # Success is 0 until a policy finishes the task: the returns' table beside it says whether it gets closer.
+    runs[0]["returns"] = [92.0, 1345.4]
+    assert "| window-close | mwm | 1 | 92 (92) | 1345 (1345) | — | — |" in summarize(runs, tmp_path)
     # Returns have no paper columns: the means are still over the tasks every method has.
     for record in runs:
         record["returns"] = [10 * v for v in record["success_rates"]]
