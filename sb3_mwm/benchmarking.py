@@ -409,8 +409,17 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         return result
     algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[spec.algo]
     kwargs = {"fast_render": spec.fast_render} if spec.env_id.startswith(("MetaWorld", "DMC")) else {}
-    env = gym.make(spec.env_id, **kwargs, **spec.env_kwargs)
     checkpoint, replay = folder / "checkpoint.zip", folder / "replay"
+    recovered = _recover_checkpoint(folder)
+    if recovered:
+        print(f"{spec.name}: checkpoint {recovered}", flush=True)
+    if result is not None and checkpoint.exists() != (replay / "meta.json").exists():
+        # Starting over would overwrite hours of a run's record: let a person decide.
+        raise RuntimeError(
+            f"{folder} has {'a checkpoint but no replay' if checkpoint.exists() else 'a replay but no checkpoint'}"
+            "; resuming needs both. Move the folder away to start the run over."
+        )
+    env = gym.make(spec.env_id, **kwargs, **spec.env_kwargs)
     env_seed = None  # the training env's seed of a resumed segment
     if checkpoint.exists() and (replay / "meta.json").exists() and result is not None:
         model = algorithm.load(checkpoint, env=env, device=spec.device)
@@ -520,16 +529,50 @@ def _learn_until(model, point: int, spec: RunSpec, after_checkpoint=None) -> Non
 
 
 def _checkpoint(model, folder: pathlib.Path) -> None:
-    """Save replay then model, each swapped in atomically."""
+    """Save model and replay as one pair: both written beside the current pair first, then swapped in by
+    renames that :func:`_recover_checkpoint` finishes or undoes after a kill at any moment (a session's end
+    kills the runs wherever they are), so a resume never meets a replay newer than its model, nor none."""
     replay, fresh, old = folder / "replay", folder / "replay.new", folder / "replay.old"
-    shutil.rmtree(fresh, ignore_errors=True)
+    model_new = folder / "checkpoint.tmp.zip"
+    _recover_checkpoint(folder)  # the leftovers of a checkpoint killed part-way, if any
     model.save_replay_buffer(fresh)
+    model.save(model_new)
     if replay.exists():
         os.replace(replay, old)
     os.replace(fresh, replay)
+    os.replace(model_new, folder / "checkpoint.zip")
     shutil.rmtree(old, ignore_errors=True)
-    model.save(folder / "checkpoint.tmp.zip")
-    os.replace(folder / "checkpoint.tmp.zip", folder / "checkpoint.zip")
+
+
+def _recover_checkpoint(folder: pathlib.Path) -> str | None:
+    """Bring a checkpoint killed part-way back to a consistent (model, replay) pair; returns what it did.
+
+    Killed between the two replay renames: the old pair is restored. Killed while the new pair was being
+    written: it is dropped, the old pair stands. Killed after the new replay was swapped in: the new model,
+    complete by then, goes in beside it (a partial one, left by the runner before this order, is dropped).
+    """
+    import zipfile
+
+    replay, fresh, old = folder / "replay", folder / "replay.new", folder / "replay.old"
+    model_new, done = folder / "checkpoint.tmp.zip", None
+    if not replay.exists() and old.exists():
+        os.replace(old, replay)
+        done = "restored the previous replay (killed between the replay's renames); the new pair dropped"
+    elif fresh.exists():
+        done = "dropped a new pair killed while being written; the previous pair stands"
+    elif model_new.exists():
+        try:
+            with zipfile.ZipFile(model_new):
+                pass
+        except zipfile.BadZipFile:
+            done = "dropped a partial model written after its replay (the runner's earlier order)"
+        else:
+            os.replace(model_new, folder / "checkpoint.zip")
+            done = "installed the new model beside its replay (killed between the renames)"
+    shutil.rmtree(fresh, ignore_errors=True)
+    model_new.unlink(missing_ok=True)
+    shutil.rmtree(old, ignore_errors=True)
+    return done
 
 
 # --- launchers ---

@@ -3,6 +3,7 @@
 import json
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -761,3 +762,89 @@ def test_collect_merges_the_segments_training_logs_and_copies_results(tmp_path):
     assert json.loads((copied / "result.json").read_text())["steps"] == [2000]
     with open(copied / "training_log.csv", newline="") as file:
         assert [row["train/kl"] for row in csv.DictReader(file)] == ["", "", "0.4", "0.3"]
+
+
+class _Killed(Exception):
+    """A session's end, at some moment of a checkpoint."""
+
+
+class _TaggedModel:
+    """Writes a replay folder and a model zip that both name the model's step, as the real ones pair."""
+
+    def __init__(self, tag: str, kill_in: str | None = None):
+        self.tag, self.kill_in = tag, kill_in
+
+    def save_replay_buffer(self, path):
+        os.makedirs(path)
+        if self.kill_in == "replay":
+            raise _Killed  # a folder with some arrays and no meta.json yet
+        with open(os.path.join(path, "meta.json"), "w") as handle:
+            handle.write(self.tag)
+
+    def save(self, path):
+        if self.kill_in == "model":
+            with open(path, "wb") as handle:
+                handle.write(b"PK\x03\x04 half a zip")
+            raise _Killed
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr("tag", self.tag)
+
+
+def _pair(folder) -> tuple[str | None, str | None]:
+    replay = folder / "replay" / "meta.json"
+    model = folder / "checkpoint.zip"
+    return (
+        replay.read_text() if replay.exists() else None,
+        zipfile.ZipFile(model).read("tag").decode() if model.exists() else None,
+    )
+
+
+@pytest.mark.parametrize(
+    ("first", "kill", "expected"),
+    [  # killed while writing the replay or the model, at each rename, while removing the old replay
+        (True, "replay", None), (True, "model", None), (True, "rename 0", None), (True, "rename 1", "new"),
+        (True, "rmtree", "new"), (False, "replay", "old"), (False, "model", "old"), (False, "rename 0", "old"),
+        (False, "rename 1", "old"), (False, "rename 2", "new"), (False, "rmtree", "new"),
+    ],
+)  # fmt: skip
+def test_a_checkpoint_killed_at_any_moment_leaves_a_consistent_pair(tmp_path, monkeypatch, first, kill, expected):
+    import sb3_mwm.benchmarking as benchmarking
+
+    if not first:
+        benchmarking._checkpoint(_TaggedModel("old"), tmp_path)
+    renames, real_replace, real_rmtree = [0], os.replace, shutil.rmtree
+
+    def replace(source, target):
+        if kill == f"rename {renames[0]}":
+            raise _Killed
+        renames[0] += 1
+        real_replace(source, target)
+
+    def rmtree(path, ignore_errors=False):
+        # The old replay's removal after the swap (a first checkpoint makes two renames, a later one three).
+        if kill == "rmtree" and str(path).endswith("replay.old") and renames[0] == (2 if first else 3):
+            raise _Killed
+        real_rmtree(path, ignore_errors=ignore_errors)
+
+    monkeypatch.setattr(benchmarking.os, "replace", replace)
+    monkeypatch.setattr(benchmarking.shutil, "rmtree", rmtree)
+    model = _TaggedModel("new", kill_in=kill if kill in ("replay", "model") else None)
+    with pytest.raises(_Killed):
+        benchmarking._checkpoint(model, tmp_path)
+    monkeypatch.undo()
+    benchmarking._recover_checkpoint(tmp_path)
+    replay, saved = _pair(tmp_path)
+    assert replay == saved == expected  # the old pair, the new one, or (a first checkpoint killed early) none
+    assert sorted(p.name for p in tmp_path.iterdir()) == ([] if saved is None else ["checkpoint.zip", "replay"])
+    benchmarking._checkpoint(_TaggedModel("next"), tmp_path)  # and the next checkpoint goes through
+    assert _pair(tmp_path) == ("next", "next")
+
+
+def test_a_run_with_a_checkpoint_and_no_replay_stops_instead_of_starting_over(tmp_path):
+    spec = _tiny_reach_spec(tmp_path, seed=3)
+    spec.folder.mkdir(parents=True)
+    (spec.folder / "result.json").write_text(json.dumps({"steps": [300], "finished": False}))
+    (spec.folder / "checkpoint.zip").write_bytes(b"")
+    with pytest.raises(RuntimeError, match="a checkpoint but no replay"):
+        run_one(spec)
+    assert json.loads((spec.folder / "result.json").read_text())["steps"] == [300]  # the record untouched
