@@ -1001,6 +1001,57 @@ def paper_aggregate(reference: list[dict], tasks: list[str], steps: list[int], *
     return aggregate([r for r in cut if r["steps"]], **kwargs)
 
 
+def subsample_power(
+    reference: list[dict],
+    tasks: list[str],
+    step: int,
+    seeds: int,
+    draws: int = 300,
+    reps: int = 2_000,
+    seed: int = 0,
+    first: str = "mwm",
+    second: str = "dreamerv2",
+) -> dict:
+    """How often ``seeds`` runs per task resolve the reference's gap at ``step``: over ``draws`` draws of
+    that many of its runs per task and method (without replacement), the share whose 95 % stratified
+    bootstrap CI of P(first > second) lies above 0.5 ("ahead") or below it ("behind"). A design check:
+    if the method reproduces the reference's effect, this is the chance a run of that design says so."""
+    tasks_kept, matrices = score_matrices(
+        [
+            {**r, "steps": [step], "success_rates": [r["success_rates"][r["steps"].index(step)]]}
+            for r in reference
+            if r["task"] in tasks and r["method"] in (first, second) and step in r["steps"]
+        ]
+    )
+    if step not in matrices or {first, second} - set(matrices[step]):
+        raise ValueError(f"the reference has no {first} and {second} runs on {tasks} at step {step}")
+    a, b = matrices[step][first], matrices[step][second]
+    if seeds > a.shape[0]:
+        raise ValueError(f"seeds={seeds} is more than the reference's {a.shape[0]} runs per task")
+    rng = np.random.default_rng(seed)
+    columns = np.arange(a.shape[1])
+    ahead = behind = 0
+    for _ in range(draws):
+        picked = []
+        for m in (a, b):  # `seeds` of the reference's runs in each task, without replacement
+            rows = np.stack([rng.choice(m.shape[0], seeds, replace=False) for _ in columns], 1)
+            picked.append(stratified_resamples(m[rows, columns], reps, rng))
+        low, high = _percentile_ci(probability_of_improvement(*picked))
+        ahead, behind = ahead + (low > 0.5), behind + (high < 0.5)
+    return {
+        "tasks": tasks_kept,
+        "step": step,
+        "seeds": seeds,
+        "reference_runs_per_task": int(a.shape[0]),
+        "draws": draws,
+        "reps": reps,
+        "improvement": f"{first} > {second}",
+        "reference_value": float(probability_of_improvement(a, b)),
+        "ahead": ahead / draws,
+        "behind": behind / draws,
+    }
+
+
 def _ci_cell(value: float, interval: list[float]) -> str:
     return f"{value:.2f} [{interval[0]:.2f}, {interval[1]:.2f}]"
 

@@ -848,3 +848,39 @@ def test_a_run_with_a_checkpoint_and_no_replay_stops_instead_of_starting_over(tm
     with pytest.raises(RuntimeError, match="a checkpoint but no replay"):
         run_one(spec)
     assert json.loads((spec.folder / "result.json").read_text())["steps"] == [300]  # the record untouched
+
+
+def test_subsample_power_counts_the_draws_that_resolve_the_gap():
+    from sb3_mwm.benchmarking import subsample_power
+
+    def reference(mwm, dreamerv2):
+        return [
+            {"task": task, "method": method, "seed": seed, "steps": [50_000], "success_rates": [rates[seed]]}
+            for task in ("metaworld_a", "metaworld_b")
+            for method, rates in (("mwm", mwm), ("dreamerv2", dreamerv2))
+            for seed in range(5)
+        ]
+
+    apart = subsample_power(reference([1.0] * 5, [0.0] * 5), ["metaworld_a", "metaworld_b"], 50_000, 3, 20, 500)
+    assert apart["ahead"] == 1.0 and apart["behind"] == 0.0 and apart["reference_value"] == 1.0
+    same = [0.0, 0.2, 0.5, 0.8, 1.0]
+    tied = subsample_power(reference(same, same), ["metaworld_a", "metaworld_b"], 50_000, 3, 20, 500)
+    assert tied["ahead"] < 0.5 and tied["reference_value"] == 0.5
+    # The other way round is "behind", never "ahead".
+    flipped = subsample_power(reference([0.0] * 5, [1.0] * 5), ["metaworld_a", "metaworld_b"], 50_000, 3, 20, 500)
+    assert flipped["ahead"] == 0.0 and flipped["behind"] == 1.0
+    with pytest.raises(ValueError, match="more than the reference's 5 runs"):
+        subsample_power(reference(same, same), ["metaworld_a"], 50_000, 6)
+    with pytest.raises(ValueError, match="no mwm and dreamerv2 runs"):
+        subsample_power(reference(same, same), ["metaworld_a"], 30_000, 3)
+
+
+def test_power_script_on_the_papers_curves(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import power
+
+    results = power.main(["--steps", "50000", "--draws", "10", "--reps", "300", "--json", str(tmp_path / "p.json")])
+    assert results[0]["tasks"] == sorted(f"metaworld_{t.replace('-', '_')}" for t in power.FAIR_TASKS)
+    assert results[0]["reference_value"] > 0.8  # the paper: 0.84 at 50K on these four tasks
+    record = json.loads((tmp_path / "p.json").read_text())
+    assert record["command"].startswith("python benchmarks/power.py --steps 50000") and record["results"] == results
