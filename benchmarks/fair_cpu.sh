@@ -23,7 +23,7 @@ export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=1
 run() {  # task, seed
   taskset -c "$core" python benchmarks/metaworld50.py --algo "$algo" --preset small --tasks "$1" --seeds "$2" \
     --budget-scale 0.1 --eval-every 10000 --fast-render --threads 1 --workers 1 --checkpoint-every 1 \
-    --checkpoint-minutes 4 \
+    --checkpoint-minutes 4 --keep-replay \
     --poll 300 --out "$out" || exit 1
 }
 for seed in 0 1 2; do

@@ -47,6 +47,9 @@ def parse_args(argv=None):
     parser.add_argument(
         "--checkpoint-minutes", type=float, default=0.0, help="also checkpoint between points this often (0: never)"
     )
+    parser.add_argument(
+        "--keep-replay", action="store_true", help="keep a finished run's replay, to resume it to a larger budget"
+    )
     parser.add_argument("--threads", type=int, default=0, help="torch threads per worker (0: default)")
     parser.add_argument("--reference-only", action="store_true", help="aggregate the authors' curves; no training")
     parser.add_argument(
@@ -96,6 +99,7 @@ def main(argv=None) -> None:
             algo=args.algo,
             checkpoint_every=args.checkpoint_every,
             checkpoint_minutes=args.checkpoint_minutes,
+            keep_replay=args.keep_replay,
             threads=args.threads,
             command=command_line("benchmarks/metaworld50.py", argv),
             **metaworld_run_fields(args),

@@ -197,6 +197,9 @@ class RunSpec:
     """Also checkpoint between evaluation points once this many minutes have passed since the last
     checkpoint (0: at evaluation points only), so that a run stopped between two slow points loses at most
     that much. Training then goes in ``chunk_steps`` pieces, checkpointed at their ends."""
+    keep_replay: bool = False
+    """Keep the last checkpoint's replay when the run finishes (removed otherwise, as it is large), so that
+    the run can be resumed to a larger budget with every transition it collected."""
     chunk_steps: int = 250
     """Policy steps per piece with ``checkpoint_minutes`` (250: one Meta-World episode, so that a checkpoint
     falls between episodes)."""
@@ -504,7 +507,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         write_progress()
         if max_points and new_points >= max_points and not last:
             break
-    if result["finished"]:
+    if result["finished"] and not spec.keep_replay:
         shutil.rmtree(replay, ignore_errors=True)  # the final model stays; the replay is large
     env.close()
     return result
