@@ -249,13 +249,20 @@ def _tiny_reach_spec(tmp_path, seed: int, **fields) -> RunSpec:
     return RunSpec(seed=seed, **{**defaults, **fields, "overrides": {**overrides, **fields.get("overrides", {})}})
 
 
-def test_run_one_stops_and_continues(tmp_path):
-    spec = _tiny_reach_spec(tmp_path, seed=1)
+@pytest.mark.parametrize("keep_replay", [False, True])
+def test_run_one_stops_and_continues(tmp_path, keep_replay):
+    spec = _tiny_reach_spec(tmp_path, seed=1, keep_replay=keep_replay)
     first = run_one(spec, max_points=1)
     assert first["steps"] == [300] and not first["finished"]
     final = run_one(spec)
     assert final["steps"] == [300, 500] and final["finished"]
-    assert not (spec.folder / "replay").exists() and (spec.folder / "checkpoint.zip").exists()
+    assert (spec.folder / "checkpoint.zip").exists()
+    # The final model stays; its replay only when asked (to resume the run to a larger budget).
+    assert (spec.folder / "replay" / "meta.json").exists() == keep_replay
+    if keep_replay:  # every policy step of the run is in it, plus each episode's first frame
+        meta = json.loads((spec.folder / "replay" / "meta.json").read_text())
+        episodes = spec.budget // spec.action_repeat // spec.env_kwargs["episode_length"]
+        assert meta["count"] == [spec.budget // spec.action_repeat + episodes]
 
 
 def test_metaworld_specs_use_the_papers_budgets():
