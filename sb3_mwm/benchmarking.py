@@ -393,6 +393,8 @@ def _segment_record(model) -> dict:
 def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     """Train and evaluate one run, resuming from its checkpoint; returns its result record.
 
+    A run that finished with ``keep_replay`` goes on to a larger ``budget`` (its replay grown to hold it).
+
     ``max_points`` stops after that many new evaluation points (for tests of resumption).
     """
     import gymnasium as gym
@@ -408,7 +410,8 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     folder = spec.folder
     folder.mkdir(parents=True, exist_ok=True)
     result = read_result(spec)
-    if result is not None and result.get("finished"):
+    done = result is not None and all(point * spec.action_repeat in result["steps"] for point in spec.eval_points())
+    if result is not None and result.get("finished") and done:
         return result
     algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[spec.algo]
     kwargs = {"fast_render": spec.fast_render} if spec.env_id.startswith(("MetaWorld", "DMC")) else {}
@@ -418,14 +421,24 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         print(f"{spec.name}: checkpoint {recovered}", flush=True)
     if result is not None and checkpoint.exists() != (replay / "meta.json").exists():
         # Starting over would overwrite hours of a run's record: let a person decide.
+        finished = " (it finished without keep_replay, which removes the replay)" if result.get("finished") else ""
         raise RuntimeError(
             f"{folder} has {'a checkpoint but no replay' if checkpoint.exists() else 'a replay but no checkpoint'}"
-            "; resuming needs both. Move the folder away to start the run over."
+            f"{finished}; resuming needs both. Move the folder away to start the run over."
         )
+    extended = result is not None and result.get("finished") and not done
+    if extended:  # a finished run resumed to a larger budget: training goes on with all of its data
+        result["finished"] = False
+        result.setdefault("budgets", [result["budget"]]).append(spec.budget)
+        result["budget"] = spec.budget
     env = gym.make(spec.env_id, **kwargs, **spec.env_kwargs)
     env_seed = None  # the training env's seed of a resumed segment
     if checkpoint.exists() and (replay / "meta.json").exists() and result is not None:
         model = algorithm.load(checkpoint, env=env, device=spec.device)
+        needed = spec.eval_points()[-1] + 1000  # as a new run sizes its replay: every step of the budget
+        if model.buffer_size < needed:  # resumed to a larger budget: no transition of the run is overwritten
+            model.buffer_size = needed
+            model.config = model.config.replace(buffer_size=needed)
         model.load_replay_buffer(replay)
         # A fresh env: a goal sequence of this run's own, new for the step the checkpoint was taken at.
         env_seed = resume_env_seed(spec.seed, model.num_timesteps)
@@ -458,6 +471,8 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             "segments": [],
         }
     result.setdefault("segments", []).append(_segment_record(model))
+    if extended:
+        result["segments"][-1].update(budget=spec.budget, buffer_size=int(model.buffer_size))
     if env_seed is not None:
         result["segments"][-1]["env_seed"] = env_seed
     # Training metrics as CSV, one file per resumed segment (SB3's CSV writer truncates an existing file).

@@ -1,5 +1,6 @@
 """The benchmark machinery: the paper's numbers from the reference file, a smoke run, resumption."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -259,10 +260,24 @@ def test_run_one_stops_and_continues(tmp_path, keep_replay):
     assert (spec.folder / "checkpoint.zip").exists()
     # The final model stays; its replay only when asked (to resume the run to a larger budget).
     assert (spec.folder / "replay" / "meta.json").exists() == keep_replay
-    if keep_replay:  # every policy step of the run is in it, plus each episode's first frame
-        meta = json.loads((spec.folder / "replay" / "meta.json").read_text())
-        episodes = spec.budget // spec.action_repeat // spec.env_kwargs["episode_length"]
-        assert meta["count"] == [spec.budget // spec.action_repeat + episodes]
+    longer = dataclasses.replace(spec, budget=700)  # the fair comparison's rule: resume to a larger budget
+    if not keep_replay:
+        with pytest.raises(RuntimeError, match="without keep_replay"):
+            run_one(longer)
+        return
+
+    def replay_rows(budget: int) -> list[int]:  # every policy step of the run, plus each episode's first frame
+        steps = budget // spec.action_repeat
+        return [steps + steps // spec.env_kwargs["episode_length"]]
+
+    assert json.loads((spec.folder / "replay" / "meta.json").read_text())["count"] == replay_rows(500)
+    extended = run_one(longer)
+    assert extended["steps"] == [300, 500, 700] and extended["finished"]
+    assert extended["budget"] == 700 and extended["budgets"] == [500, 700]
+    assert extended["segments"][-1]["budget"] == 700 and extended["segments"][-1]["policy_steps"] == 250
+    meta = json.loads((spec.folder / "replay" / "meta.json").read_text())
+    assert meta["count"] == replay_rows(700) and meta["capacity"] >= 350  # grown: no step overwritten
+    assert run_one(longer) == extended  # finished at the larger budget: nothing more to do
 
 
 def test_metaworld_specs_use_the_papers_budgets():
@@ -552,7 +567,6 @@ def _protocol_spec(tmp_path, algo: str, seed: int) -> RunSpec:
 
 
 def test_runs_have_their_own_goal_sequences_and_methods_are_evaluated_on_paired_episodes(tmp_path, monkeypatch):
-    import dataclasses
 
     import numpy as np
 

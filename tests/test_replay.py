@@ -150,6 +150,29 @@ def test_save_and_load_including_the_unfinished_episode(tmp_path):
         buffer.load(tmp_path / "nothing")
 
 
+def test_a_replay_loads_into_a_larger_capacity_only_where_it_never_wrapped(tmp_path):
+    # A run resumed to a larger budget grows its replay; no row may move or be lost on the way.
+    buffer = SequenceReplayBuffer(100, OBS, ACT, storage="memory", seed=1)
+    fill(buffer, [[30, 30, 30]])  # 93 rows of 100: not wrapped
+    buffer.save(tmp_path / "small")
+    larger = SequenceReplayBuffer(250, OBS, ACT, storage="memory", seed=2)
+    larger.load(tmp_path / "small")
+    assert larger.capacity == 250 and larger.size() == buffer.size() == 93
+    for name in buffer.data:
+        np.testing.assert_array_equal(larger.data[name][:100], buffer.data[name])
+    fill(larger, [[30, 30, 30]])  # 93 more rows: past the old capacity, nothing overwritten
+    assert larger.size() == 186
+    np.testing.assert_array_equal(larger.data["observation"][:93], buffer.data["observation"][:93])
+    check_windows(larger.sample(16, 20))
+
+    fill(buffer, [[30, 30]])  # 155 rows into 100: the oldest were overwritten, rows sit on a ring
+    buffer.save(tmp_path / "wrapped")
+    with pytest.raises(ValueError, match="never wrapped"):
+        SequenceReplayBuffer(250, OBS, ACT, storage="memory").load(tmp_path / "wrapped")
+    with pytest.raises(ValueError, match="capacity 50"):
+        SequenceReplayBuffer(50, OBS, ACT, storage="memory").load(tmp_path / "small")
+
+
 def test_own_temporary_disk_folder_is_removed_with_the_buffer(tmp_path):
     import gc
 

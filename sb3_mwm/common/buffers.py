@@ -308,17 +308,23 @@ class SequenceReplayBuffer:
         (path / "meta.json").write_text(json.dumps(meta))
 
     def load(self, path: str | os.PathLike) -> None:
-        """Read a replay written by :meth:`save` into this (same-shaped) buffer."""
+        """Read a replay written by :meth:`save` into this buffer: the same shapes, and the same capacity or,
+        where the saved replay never wrapped around, a larger one (a run resumed to a larger budget)."""
         path = pathlib.Path(path)
         meta_file = path / "meta.json"
         if not meta_file.exists():
             raise FileNotFoundError(f"{path} is not a saved replay (no meta.json)")
         meta = json.loads(meta_file.read_text())
-        mine = (self.capacity, self.n_envs, list(self.obs_shape), self.action_dim)
-        theirs = (meta["capacity"], meta["n_envs"], meta["obs_shape"], meta["action_dim"])
+        mine = (self.n_envs, list(self.obs_shape), self.action_dim)
+        theirs = (meta["n_envs"], meta["obs_shape"], meta["action_dim"])
         if mine != theirs:
+            raise ValueError(f"Saved replay (n_envs, obs shape, action dim) = {theirs} does not match this one {mine}")
+        wrapped = max(meta["count"], default=0) > meta["capacity"]
+        if self.capacity < meta["capacity"] or (self.capacity != meta["capacity"] and wrapped):
             raise ValueError(
-                f"Saved replay (capacity, n_envs, obs shape, action dim) = {theirs} does not match this one {mine}"
+                f"Saved replay of capacity {meta['capacity']:,} per env ({max(meta['count'], default=0):,} rows "
+                f"written) cannot be read into capacity {self.capacity:,}: a replay loads into the same capacity "
+                "or, if it never wrapped around, a larger one"
             )
         for name, array in self.data.items():
             source = np.load(path / f"{name}.npy", mmap_mode="r")
