@@ -16,13 +16,16 @@
 set -u
 algo=${1:?mwm or dreamerv2}; core=${2:?a CPU core}; out=${3:?output folder}
 code=${CODE:-$(cd "$(dirname "$0")/.." && pwd)}
+# BUDGET_SCALE=0.2 resumes every finished run (kept with its replay) to 100K env steps: the issue's rule when
+# the aggregate CIs overlap at 50K.
+scale=${BUDGET_SCALE:-0.1}
 cd "$code"
 export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=1
 # Seed by seed across the four separating tasks (one seed of each gives the first stratified aggregate),
 # then window-close. A run already started (plate-slide-back seed 0) resumes where it stopped.
 run() {  # task, seed
   taskset -c "$core" python benchmarks/metaworld50.py --algo "$algo" --preset small --tasks "$1" --seeds "$2" \
-    --budget-scale 0.1 --eval-every 10000 --fast-render --threads 1 --workers 1 --checkpoint-every 1 \
+    --budget-scale "$scale" --eval-every 10000 --fast-render --threads 1 --workers 1 --checkpoint-every 1 \
     --checkpoint-minutes 4 --keep-replay \
     --poll 300 --out "$out" || exit 1
 }
