@@ -270,13 +270,14 @@ def test_run_one_stops_and_continues(tmp_path, keep_replay):
         steps = budget // spec.action_repeat
         return [steps + steps // spec.env_kwargs["episode_length"]]
 
-    assert json.loads((spec.folder / "replay" / "meta.json").read_text())["count"] == replay_rows(500)
+    meta = json.loads((spec.folder / "replay" / "meta.json").read_text())
+    assert meta["count"] == replay_rows(500) and meta["capacity"] == 250 + 1000  # sized to the budget
     extended = run_one(longer)
     assert extended["steps"] == [300, 500, 700] and extended["finished"]
     assert extended["budget"] == 700 and extended["budgets"] == [500, 700]
     assert extended["segments"][-1]["budget"] == 700 and extended["segments"][-1]["policy_steps"] == 250
     meta = json.loads((spec.folder / "replay" / "meta.json").read_text())
-    assert meta["count"] == replay_rows(700) and meta["capacity"] >= 350  # grown: no step overwritten
+    assert meta["count"] == replay_rows(700) and meta["capacity"] == 350 + 1000  # grown to the new budget
     assert run_one(longer) == extended  # finished at the larger budget: nothing more to do
 
 
