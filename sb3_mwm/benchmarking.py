@@ -410,7 +410,8 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     folder = spec.folder
     folder.mkdir(parents=True, exist_ok=True)
     result = read_result(spec)
-    done = result is not None and all(point * spec.action_repeat in result["steps"] for point in spec.eval_points())
+    recorded = set(result.get("steps", [])) if result is not None else set()
+    done = result is not None and all(point * spec.action_repeat in recorded for point in spec.eval_points())
     if result is not None and result.get("finished") and done:
         return result
     algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[spec.algo]
