@@ -430,7 +430,9 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     extended = result is not None and result.get("finished") and not done
     if extended:  # a finished run resumed to a larger budget: training goes on with all of its data
         result["finished"] = False
-        result.setdefault("budgets", [result["budget"]]).append(spec.budget)
+        budgets = result.setdefault("budgets", [result["budget"]])
+        if budgets[-1] != spec.budget:  # not again where an extension was killed before its first record
+            budgets.append(spec.budget)
         result["budget"] = spec.budget
     env = gym.make(spec.env_id, **kwargs, **spec.env_kwargs)
     env_seed = None  # the training env's seed of a resumed segment
