@@ -412,7 +412,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     result = read_result(spec)
     recorded = set(result.get("steps", [])) if result is not None else set()
     done = result is not None and all(point * spec.action_repeat in recorded for point in spec.eval_points())
-    if result is not None and result.get("finished") and done:
+    if done and result.get("finished"):
         return result
     algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[spec.algo]
     kwargs = {"fast_render": spec.fast_render} if spec.env_id.startswith(("MetaWorld", "DMC")) else {}
@@ -434,21 +434,21 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         if budgets[-1] != spec.budget:  # not again where an extension was killed before its first record
             budgets.append(spec.budget)
         result["budget"] = spec.budget
+    replay_size = spec.eval_points()[-1] + 1000  # every step of the budget (not the default 2M steps)
     env = gym.make(spec.env_id, **kwargs, **spec.env_kwargs)
     env_seed = None  # the training env's seed of a resumed segment
     if checkpoint.exists() and (replay / "meta.json").exists() and result is not None:
         model = algorithm.load(checkpoint, env=env, device=spec.device)
-        needed = spec.eval_points()[-1] + 1000  # as a new run sizes its replay: every step of the budget
-        if model.buffer_size < needed:  # resumed to a larger budget: no transition of the run is overwritten
-            model.buffer_size = needed
-            model.config = model.config.replace(buffer_size=needed)
+        if model.buffer_size < replay_size:  # resumed to a larger budget: no transition of the run is overwritten
+            model.buffer_size = replay_size
+            model.config = model.config.replace(buffer_size=replay_size)
         model.load_replay_buffer(replay)
         # A fresh env: a goal sequence of this run's own, new for the step the checkpoint was taken at.
         env_seed = resume_env_seed(spec.seed, model.num_timesteps)
         model.env.seed(env_seed)
     else:
         # A replay sized to the run's budget, not the default 2M steps (a 50K-env-step run needs 25K).
-        overrides = {"buffer_size": spec.eval_points()[-1] + 1000, **spec.overrides}
+        overrides = {"buffer_size": replay_size, **spec.overrides}
         model = algorithm(env, preset=spec.preset, seed=spec.seed, device=spec.device, **overrides)
         result = {
             "task": spec.task,

@@ -568,7 +568,6 @@ def _protocol_spec(tmp_path, algo: str, seed: int) -> RunSpec:
 
 
 def test_runs_have_their_own_goal_sequences_and_methods_are_evaluated_on_paired_episodes(tmp_path, monkeypatch):
-
     import numpy as np
 
     from sb3_mwm.benchmarking import eval_episode_seeds, resume_env_seed, train_env_seed

@@ -319,10 +319,10 @@ class SequenceReplayBuffer:
         theirs = (meta["n_envs"], meta["obs_shape"], meta["action_dim"])
         if mine != theirs:
             raise ValueError(f"Saved replay (n_envs, obs shape, action dim) = {theirs} does not match this one {mine}")
-        wrapped = max(meta["count"], default=0) > meta["capacity"]
-        if self.capacity < meta["capacity"] or (self.capacity != meta["capacity"] and wrapped):
+        written = max(meta["count"], default=0)  # rows ever written to the fullest env
+        if self.capacity < meta["capacity"] or (self.capacity != meta["capacity"] and written > meta["capacity"]):
             raise ValueError(
-                f"Saved replay of capacity {meta['capacity']:,} per env ({max(meta['count'], default=0):,} rows "
+                f"Saved replay of capacity {meta['capacity']:,} per env ({written:,} rows "
                 f"written) cannot be read into capacity {self.capacity:,}: a replay loads into the same capacity "
                 "or, if it never wrapped around, a larger one"
             )
