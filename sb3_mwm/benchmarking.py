@@ -1118,15 +1118,20 @@ def aggregate_statement(ours: dict, paper: dict | None = None, first: str = "mwm
     """The comparison at the last shared step in one sentence, ours then the paper's on the same tasks:
     each method's IQM and P(first > second) with their 95 % CIs, and which is ahead. A method is called
     ahead only where the CI of P(improvement) excludes 0.5 (Agarwal et al. 2021); otherwise the two are
-    not separated. Empty where either method has no aggregate."""
+    not separated. With one run per task no method is called ahead: a stratified bootstrap of one run
+    per task resamples nothing, so its "CI" is the point itself. Empty where either method has no
+    aggregate."""
     names = [_METHOD_NAMES.get(m, m) for m in (first, second)]
 
     def clause(agg: dict) -> str:
         i, p = len(agg["steps"]) - 1, agg["improvement"][f"{first} > {second}"]
         a, b = (_ci_cell(agg["methods"][m]["iqm"][i], agg["methods"][m]["iqm_ci"][i]) for m in (first, second))
         low, high = p["ci"][i]
-        verdict = f"{names[0]} ahead" if low > 0.5 else f"{names[1]} ahead" if high < 0.5 else "not separated"
-        because = "its CI excludes 0.5" if verdict != "not separated" else "its CI includes 0.5"
+        if agg["runs_per_task"] < 2:
+            verdict, because = "not called", "one run per task: its bootstrap CI has no spread"
+        else:
+            verdict = f"{names[0]} ahead" if low > 0.5 else f"{names[1]} ahead" if high < 0.5 else "not separated"
+            because = "its CI excludes 0.5" if verdict != "not separated" else "its CI includes 0.5"
         probability = _ci_cell(p["value"][i], p["ci"][i])
         return (
             f"{names[0]} IQM {a} vs {names[1]} {b}, P({names[0]} > {names[1]}) = {probability}: {verdict} ({because})"

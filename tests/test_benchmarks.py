@@ -693,6 +693,13 @@ def test_aggregate_gives_rliables_estimators_with_stratified_bootstrap_cis():
     assert tied["improvement"]["mwm > dreamerv2"]["value"][-1] == 0.5
     assert aggregate_statement(tied).endswith(": not separated (its CI includes 0.5).")
     assert aggregate_statement(aggregate(_records({("mwm", "a", 0): [0.5, 0.5, 0.5]}), reps=10)) == ""
+    # One run per task: its bootstrap "CI" is the point itself, so nothing is called ahead however far apart.
+    single = aggregate(
+        _records({("mwm", t, 0): [0.0, 0.0, 0.9] for t in "ab"} | {("dreamerv2", t, 0): [0.0] * 3 for t in "ab"}),
+        reps=200,
+    )
+    assert single["runs_per_task"] == 1 and single["improvement"]["mwm > dreamerv2"]["ci"][-1] == [1.0, 1.0]
+    assert aggregate_statement(single).endswith(": not called (one run per task: its bootstrap CI has no spread).")
 
 
 def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
