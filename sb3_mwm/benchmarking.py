@@ -1084,7 +1084,8 @@ def aggregate_table(ours: dict, paper: dict | None = None) -> list[str]:
     lines = [
         f"Aggregates over {len(ours['tasks'])} task(s) × {ours['runs_per_task']} seed(s) per method "
         f"({', '.join(key_task(t) if t.startswith('metaworld_') else t for t in ours['tasks'])}): "
-        f"point estimate [95 % stratified bootstrap CI, {ours['reps']:,} resamples] (rliable's estimators).",
+        f"point estimate [95 % stratified bootstrap CI, {ours['reps']:,} resamples] (rliable's estimators)"
+        + (f"; {ours['selection']}." if ours.get("selection") else "."),
         "",
         "| env steps | source | "
         + " | ".join(
@@ -1181,11 +1182,23 @@ def plot_aggregate(ours: dict, paper: dict | None, path) -> None:
     plt.close(figure)
 
 
+def aggregated_runs(results: list[dict]) -> tuple[list[dict], str]:
+    """The runs an aggregate is taken over, and how they were chosen: the finished runs once every method
+    has one on a shared (task, seed), so that a run still in progress does not cut every curve back to the
+    points it has reached; until then every run so far (their shared points)."""
+    finished = [r for r in results if r.get("finished")]
+    if score_matrices(finished)[1]:
+        left = len(results) - len(finished)
+        return finished, "finished runs" + (f" ({left} in progress left out)" if left else "")
+    return results, "runs so far (none finished on a task and seed that every method ran)"
+
+
 def write_aggregate(results: list[dict], out, reference: list[dict] | None = None, reps: int = AGGREGATE_REPS) -> str:
     """aggregate.json, aggregate.md and aggregate.png for Meta-World success rates (the table and
     :func:`aggregate_statement`); returns the Markdown."""
     out = pathlib.Path(out)
-    ours = aggregate(results, reps=reps)
+    results, selection = aggregated_runs(results)
+    ours = {**aggregate(results, reps=reps), "selection": selection}
     reference = load_reference() if reference is None else reference
     paper = paper_aggregate(reference, ours["tasks"], ours["steps"], reps=reps) if ours["steps"] else None
     statement = aggregate_statement(ours, paper)

@@ -726,6 +726,16 @@ def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
     )
     assert "The paper on the same tasks (5 seeds): MWM IQM" in saved["statement"]
     assert (tmp_path / "aggregate.png").stat().st_size > 5_000
+    assert "; runs so far (none finished" in markdown  # no run is marked finished: every run, at shared points
+    # Once every method has a finished run on a shared (task, seed), a run in progress on another task no
+    # longer cuts the curves back to its first point: the aggregate is over the finished runs.
+    done = [{**r, "finished": True} for r in records[1:]]
+    started = _records({(m, "metaworld_window_open", 0): [0.0] for m in ("mwm", "dreamerv2")}, steps=(10_000,))
+    markdown = write_aggregate(done + started, tmp_path, reps=200)
+    saved = json.loads((tmp_path / "aggregate.json").read_text())
+    assert saved["ours"]["tasks"] == ["metaworld_reach"] and saved["ours"]["steps"] == [10_000, 30_000, 50_000]
+    assert saved["ours"]["selection"] == "finished runs (2 in progress left out)" and "; finished runs (2" in markdown
+    assert saved["statement"].startswith("At 50K env steps over 1 task(s) × 1 seed(s)")
 
 
 def test_timed_checkpoints_between_points_and_a_resume_from_one(tmp_path, monkeypatch):
