@@ -1,0 +1,175 @@
+"""World-model diagnostics: episodes read back from a saved replay, and each measure lined up with its step."""
+
+import contextlib
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_mwm.common.buffers import SequenceReplayBuffer
+from sb3_mwm.diagnostics import discounted_sums, replay_episodes, world_model_diagnostics
+from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
+from sb3_mwm.dreamerv2.policies import DreamerV2Policy
+from sb3_mwm.mwm.policies import MWMPolicy
+from tests.helpers import ACTION_SPACE, OBS_SPACE, tiny_config
+
+
+def reward_of(step):
+    """Rewards that differ from step to step (0 on the first row, which no action led to)."""
+    return np.where(step == 0, 0.0, (np.asarray(step) * 7 % 13) / 13.0 + 0.1)
+
+
+def record(buffer, lengths, unfinished=0):
+    """Episodes of the given lengths (then ``unfinished`` steps of one more) through ``add``, SB3-style.
+
+    A frame's first pixel holds its episode, the second its step; action[0] is the step it leads to.
+    """
+
+    def frame(episode, step):
+        out = np.zeros((1, 3, 64, 64), np.uint8)
+        out[0, 0, 0, 0], out[0, 0, 0, 1] = episode, step
+        return out
+
+    for episode, length in enumerate([*lengths, unfinished]):
+        for step in range(1, length + 1):
+            done = step == length and episode < len(lengths)
+            action = np.zeros((1, 4), np.float32)
+            action[0, 0] = step
+            reward = reward_of(np.array([step]))
+            buffer.add(frame(episode, step - 1), frame(episode, step), action, reward, [done], [{}])
+
+
+def test_replay_episodes_reads_complete_episodes_back(tmp_path):
+    buffer = SequenceReplayBuffer(1_000, OBS_SPACE, ACTION_SPACE, storage="memory")
+    record(buffer, [6, 8, 5, 7], unfinished=3)
+    buffer.save(tmp_path / "replay")
+    last = replay_episodes(tmp_path / "replay", 2)
+    assert [len(e["reward"]) for e in last] == [6, 8]  # episodes 2 and 3 (T + 1 rows); not the unfinished one
+    for episode, got in zip((2, 3), last):
+        assert (got["observation"][:, 0, 0, 0] == episode).all()
+        steps = got["observation"][:, 0, 0, 1].astype(int)
+        assert (steps == np.arange(len(steps))).all()
+        assert (got["action"][0] == 0).all() and (got["action"][1:, 0] == steps[1:]).all()
+        np.testing.assert_allclose(got["reward"], reward_of(steps))
+    spread = replay_episodes(tmp_path / "replay", 3, pick="spread")
+    assert [e["observation"][0, 0, 0, 0] for e in spread] == [0, 2, 3]  # oldest to newest, evenly
+    assert len(replay_episodes(tmp_path / "replay", 10)) == 4
+    with pytest.raises(ValueError, match="pick"):
+        replay_episodes(tmp_path / "replay", 2, pick="first")
+
+
+def test_replay_episodes_skips_what_the_ring_overwrote(tmp_path):
+    buffer = SequenceReplayBuffer(20, OBS_SPACE, ACTION_SPACE, storage="memory")
+    record(buffer, [6, 6, 6, 6])  # 28 rows in a ring of 20: episode 0 and part of 1 overwritten
+    buffer.save(tmp_path / "replay")
+    episodes = replay_episodes(tmp_path / "replay", 10)
+    assert [e["observation"][0, 0, 0, 0] for e in episodes] == [2, 3]
+    assert all((e["observation"][:, 0, 0, 1] == np.arange(7)).all() for e in episodes)
+    empty = SequenceReplayBuffer(20, OBS_SPACE, ACTION_SPACE, storage="memory")
+    record(empty, [], unfinished=4)
+    empty.save(tmp_path / "empty")
+    with pytest.raises(ValueError, match="no complete episode"):
+        replay_episodes(tmp_path / "empty", 2)
+
+
+def test_discounted_sums():
+    reward = np.array([[1.0, 2.0, 3.0, 4.0]])
+    np.testing.assert_allclose(discounted_sums(reward, 0.5), [[1 + 1 + 0.75 + 0.5, 2 + 1.5 + 1, 3 + 2, 4]])
+    np.testing.assert_allclose(discounted_sums(reward, 0.5, length=2), [[2, 3.5, 5, 4]])
+
+
+class StepWorldModel:
+    """A world model that knows the step it is at exactly: its feature is the step (read from the frame
+    when observing, from the action when imagining), its decoder returns it, its reward head maps it to the
+    step's reward. Every measure of it is perfect only where each prediction is lined up with its step."""
+
+    def __init__(self, gamma, steps, shift=0):
+        self.shift = shift
+        self.encoder = lambda inputs: inputs
+        self.decoder = lambda feature: feature
+        self.rssm = self
+        returns = discounted_sums(reward_of(np.arange(steps))[1:], gamma)
+        self.returns = torch.as_tensor(np.append(returns, 0.0), dtype=torch.float32)
+
+    def logits(self, t):
+        return torch.zeros(*t.shape, 2, 3)
+
+    def observe(self, embed, action, is_first):
+        state = {"t": embed[..., 0], "logits": self.logits(embed[..., 0])}
+        return state, dict(state)
+
+    def imagine(self, action, state):
+        t = action[..., 0] + self.shift
+        return {"t": t, "logits": self.logits(t)}
+
+    def feature(self, state):
+        return state["t"][..., None]
+
+    def reward(self, feature):
+        return torch.as_tensor(reward_of(feature[..., 0].round().long().numpy()), dtype=torch.float32)
+
+
+def step_policy(steps, shift=0):
+    config = tiny_config(gamma=0.9)  # the value is compared where 1 / (1 - gamma) = 10 steps are left
+    world_model = StepWorldModel(config.gamma, steps, shift)
+    critic = lambda feature: world_model.returns[feature[..., 0].round().long()]  # noqa: E731
+    return types.SimpleNamespace(
+        config=config,
+        device=torch.device("cpu"),
+        world_model=world_model,
+        actor_critic=types.SimpleNamespace(critic=critic),
+        autocast=contextlib.nullcontext,
+        model_inputs=lambda frames: (frames[..., 0, 0, 1:2].float(),) * 2,  # (B, T, 1): the step
+    )
+
+
+def step_episodes(tmp_path, lengths):
+    buffer = SequenceReplayBuffer(1_000, OBS_SPACE, ACTION_SPACE, storage="memory")
+    record(buffer, lengths)
+    buffer.save(tmp_path / "replay")
+    return replay_episodes(tmp_path / "replay", len(lengths))
+
+
+def test_each_prediction_is_measured_against_its_own_step(tmp_path):
+    episodes = step_episodes(tmp_path, [40, 40])
+    out = world_model_diagnostics(step_policy(41), episodes, context=5, horizon=10, stride=3)
+    assert out["steps"] == 82 and out["windows"] == 2 * len(range(0, 41 - 15 + 1, 3))
+    filtering, open_loop = out["filtering"], out["open_loop"]
+    for name in ("reward_r2", "reward_corr", "target_explained", "target_explained_overall", "value_corr"):
+        assert filtering[name] == pytest.approx(1.0), name
+    assert filtering["reward_mae"] == pytest.approx(0.0, abs=1e-6) and filtering["kl"] == pytest.approx(0.0)
+    for name in ("reward_r2", "target_explained", "target_explained_overall"):
+        assert len(open_loop[name]) == 10 and np.allclose(open_loop[name], 1.0), name
+    assert open_loop["return_r2"] == pytest.approx(1.0) and open_loop["return_ratio"] == pytest.approx(1.0)
+    # Imagination one step off: every open-loop measure says so, the filtering ones do not change.
+    off = world_model_diagnostics(step_policy(41, shift=1), episodes, context=5, horizon=10, stride=3)
+    assert off["filtering"]["reward_r2"] == pytest.approx(1.0)
+    assert max(off["open_loop"]["reward_r2"]) < 0.5 and max(off["open_loop"]["target_explained"]) < 0.999
+    assert off["open_loop"]["return_r2"] < 0.9
+
+
+@pytest.mark.parametrize(
+    "policy",
+    [
+        lambda: MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config()),
+        lambda: DreamerV2Policy(OBS_SPACE, ACTION_SPACE, config=tiny_config(**DREAMERV2_OVERRIDES)),
+    ],
+    ids=["mwm", "dreamerv2"],
+)
+def test_diagnostics_of_a_real_policy(tmp_path, policy):
+    episodes = step_episodes(tmp_path, [24, 30])
+    model = policy()
+    out = world_model_diagnostics(model, episodes, context=3)
+    assert out["horizon"] == 10 and out["steps"] == 25 + 31
+    assert len(out["open_loop"]["reward_r2"]) == len(out["open_loop"]["target_explained"]) == 10
+    values = [*out["filtering"].values(), *out["open_loop"]["reward_corr"], out["open_loop"]["return_corr"]]
+    assert np.isfinite(values).all()
+    assert out["filtering"]["kl"] >= 0
+    if isinstance(model, MWMPolicy):  # the AE's own reward head, from single frames
+        assert set(out["autoencoder"]) == {"reward_r2_masked", "reward_r2_unmasked"}
+        assert np.isfinite(list(out["autoencoder"].values())).all()
+    else:
+        assert out["autoencoder"] is None
+    with pytest.raises(ValueError, match="at least context \\+ horizon"):
+        world_model_diagnostics(model, episodes, context=20)
