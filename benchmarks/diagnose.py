@@ -40,8 +40,8 @@ def load_run_model(folder: pathlib.Path):
 def table(records: list[dict]) -> list[str]:
     """Markdown rows: one per (model, episodes) pair."""
     lines = [
-        "| model (policy steps) | episodes of | steps | mean / max reward | reward R² (filter) | AE reward R², masked / unmasked "
-        "| target expl., episode / overall "
+        "| model (policy steps) | episodes of | steps | mean / max reward | reward R² (filter) | "
+        "AE reward R², masked / unmasked | target expl., episode / overall "
         "(filter) | KL | value corr | reward R² open loop h1 / h5 / h15 | target expl. h15, episode / overall | "
         "imagined / real return (corr) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
