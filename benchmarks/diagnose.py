@@ -108,6 +108,7 @@ def main(argv=None) -> list[dict]:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     started = time.time()
+    provenance = environment_record("cpu", None)  # before this run rewrites its own (tracked) outputs
     folders = [pathlib.Path(run) for run in args.runs]
     for folder in folders:
         if not (folder / "replay" / "meta.json").exists():
@@ -131,7 +132,7 @@ def main(argv=None) -> list[dict]:
     plot(records, out / "diagnostics.png")
     record = {
         "command": command_line("benchmarks/diagnose.py", argv),
-        **environment_record("cpu", None),
+        **provenance,
         "threads": args.threads,
         "seconds": time.time() - started,
         "results": records,
