@@ -335,3 +335,15 @@ def test_bf16_timing_probe_is_small_and_positive():
 
     assert bf16_to_fp32_time_ratio(size=32, repeats=1) > 0
     assert isinstance(cpu_model(), str) and cpu_model()
+
+
+def test_the_bf16_probe_leaves_the_global_rng_alone(fresh_bf16_check):
+    """The probe runs lazily, at a model's first autocast: drawing from the global RNG there shifted every
+    later draw of a seeded run by whether the probe had run before in the process."""
+    precision = fresh_bf16_check
+    torch.manual_seed(0)
+    expected = torch.rand(3)
+    torch.manual_seed(0)
+    precision.native_bf16("cpu")  # not cached: the timed probe runs where the flags claim bf16
+    precision.bf16_to_fp32_time_ratio(size=16, repeats=1)
+    assert torch.equal(torch.rand(3), expected)

@@ -54,8 +54,11 @@ def cpu_bf16_flags() -> list[str] | None:
 
 
 def _matmul_seconds(dtype: torch.dtype, size: int, repeats: int) -> float:
-    a = torch.randn(size, size).to(dtype)
-    b = torch.randn(size, size).to(dtype)
+    # A private stream: the probe runs lazily (at a model's first autocast), and drawing from the global
+    # RNG there shifted every later draw of a seeded run by whether the cached probe had run before.
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=generator).to(dtype)
+    b = torch.randn(size, size, generator=generator).to(dtype)
     torch.mm(a, b)  # warm-up (kernel selection, oneDNN's first-call set-up)
     best = float("inf")
     for _ in range(repeats):
