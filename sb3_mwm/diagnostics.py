@@ -158,7 +158,8 @@ def world_model_diagnostics(
         inputs, target = policy.model_inputs(frames)  # (1, T, ...) each
         episode_mean = target.float().mean(1, keepdim=True)
         with policy.autocast():
-            post, prior = rssm.observe(world_model.encoder(inputs), action, is_first)
+            embed = world_model.encoder(inputs)  # (1, T, E): per frame, so the windows index it too
+            post, prior = rssm.observe(embed, action, is_first)
             feature = rssm.feature(post)  # (1, T, F)
             reconstruction = world_model.decoder(feature)
             pred_reward = world_model.reward(feature)
@@ -181,10 +182,10 @@ def world_model_diagnostics(
         rows = torch.as_tensor(first[:, None] + np.arange(length), device=device)  # (W, L)
         window_is_first = torch.zeros(len(first), length, device=device)
         window_is_first[:, 0] = 1
-        window_inputs = inputs[0][rows]
         with policy.autocast():
-            embed = world_model.encoder(window_inputs[:, :context])
-            post, _ = rssm.observe(embed, action[0][rows][:, :context], window_is_first[:, :context])
+            post, _ = rssm.observe(
+                embed[0][rows][:, :context], action[0][rows][:, :context], window_is_first[:, :context]
+            )
             last = {key: value[:, -1] for key, value in post.items()}
             imagined = rssm.feature(rssm.imagine(action[0][rows][:, context:], last))  # (W, H, F)
             predicted = world_model.decoder(imagined)
