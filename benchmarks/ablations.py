@@ -9,22 +9,30 @@ mwm-plain-ae (mask ratio 0), mwm-mask-0.5, mwm-cls (CLS-only world-model input, 
 mwm-ae-small / mwm-ae-large (AE depth, Fig. 11b), mwm-no-ae-reward (Fig. 16), mwm-frozen-transfer and
 mwm-transfer (AE from another task's model, frozen or trained on, Fig. 15), dreamerv2, dreamerv2-vit
 (Fig. 11c). Writes per-run results, summary.csv / summary.md and one curves.png with every variant.
+
+Two variants test what a shrunk preset (``small``) changes on MWM's side only: mwm-feature-256 weights the
+world model's feature loss as if it summed over the paper's 256 AE channels (x2 at ``small``'s 128; the
+default at paper size), mwm-ae-batch-x4 trains the AE on 4x the preset's frames per update.
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 
 from sb3_mwm.benchmarking import (
     add_metaworld_arguments,
     add_run_arguments,
+    command_line,
     metaworld_run_fields,
     metaworld_specs,
     run_all,
     summarize,
 )
+from sb3_mwm.common.config import MWMConfig, get_config
 
-VARIANTS: dict[str, tuple[str, dict]] = {
+# A variant's overrides: fixed, or a function of the config it changes (the preset with --config applied).
+VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm": ("mwm", {}),
     "mwm-pixel-mask": ("mwm", {"mask_type": "pixel"}),
     "mwm-plain-ae": ("mwm", {"mask_ratio": 0.0}),
@@ -33,12 +41,22 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "mwm-ae-small": ("mwm", {"ae_depth": 2, "ae_decoder_depth": 2}),
     "mwm-ae-large": ("mwm", {"ae_depth": 8, "ae_decoder_depth": 4}),
     "mwm-no-ae-reward": ("mwm", {"ae_reward_head": False}),
+    "mwm-feature-256": ("mwm", lambda config: {"reconstruction_scale": 256 / config.ae_width}),
+    "mwm-ae-batch-x4": ("mwm", lambda config: {"ae_batch_size": 4 * config.ae_batch_size}),
     "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),
     "dreamerv2-vit": ("dreamerv2", {"dreamer_encoder": "vit"}),
 }
 TRANSFER = {"mwm-frozen-transfer", "mwm-transfer"}
+
+
+def variant_overrides(variant: str, preset: str, overrides: dict) -> dict:
+    """The config overrides of ``variant`` on ``preset``; ``overrides`` (--config) win over the variant's."""
+    changes = VARIANTS[variant][1]
+    if callable(changes):
+        changes = changes(get_config(preset, **overrides))
+    return {**changes, **overrides}
 
 
 def main(argv=None) -> None:
@@ -52,15 +70,21 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if TRANSFER & set(args.variants) and not args.autoencoder_from:
         parser.error("the transfer variants need --autoencoder-from MODEL.zip")
+    command = command_line("benchmarks/ablations.py", argv)
     specs = []
     for variant in args.variants:
-        algo, overrides = VARIANTS[variant]
+        algo = VARIANTS[variant][0]
         fields = metaworld_run_fields(args)
-        fields["overrides"] = {**overrides, **fields["overrides"]}  # --config wins over the variant
+        try:
+            fields["overrides"] = variant_overrides(variant, args.preset, fields["overrides"])
+        except (TypeError, ValueError) as error:  # an unknown or invalid --config option
+            raise SystemExit(str(error)) from error
         if variant in TRANSFER:
             fields["overrides"]["autoencoder_from"] = args.autoencoder_from
         try:
-            specs += metaworld_specs(args.tasks, args.seeds, args.budget_scale, algo=algo, label=variant, **fields)
+            specs += metaworld_specs(
+                args.tasks, args.seeds, args.budget_scale, algo=algo, label=variant, command=command, **fields
+            )
         except ValueError as error:
             raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs: variants {args.variants} x tasks {args.tasks} x seeds {args.seeds}")

@@ -43,14 +43,6 @@ def parse_args(argv=None):
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     add_run_arguments(parser, preset="metaworld", out="benchmarks/out/metaworld50")
     add_metaworld_arguments(parser)
-    parser.add_argument("--checkpoint-every", type=int, default=5, help="evaluation points between checkpoints")
-    parser.add_argument(
-        "--checkpoint-minutes", type=float, default=0.0, help="also checkpoint between points this often (0: never)"
-    )
-    parser.add_argument(
-        "--keep-replay", action="store_true", help="keep a finished run's replay, to resume it to a larger budget"
-    )
-    parser.add_argument("--threads", type=int, default=0, help="torch threads per worker (0: default)")
     parser.add_argument("--reference-only", action="store_true", help="aggregate the authors' curves; no training")
     parser.add_argument(
         "--summary-only", action="store_true", help="summarise the runs/*/result.json already in --out; no training"
@@ -97,10 +89,6 @@ def main(argv=None) -> None:
             args.seeds,
             args.budget_scale,
             algo=args.algo,
-            checkpoint_every=args.checkpoint_every,
-            checkpoint_minutes=args.checkpoint_minutes,
-            keep_replay=args.keep_replay,
-            threads=args.threads,
             command=command_line("benchmarks/metaworld50.py", argv),
             **metaworld_run_fields(args),
         )

@@ -296,6 +296,14 @@ def add_metaworld_arguments(parser) -> None:
         metavar="KEY=VALUE",
         help="extra env argument, e.g. episode_length=50 for quick checks (not the paper's protocol)",
     )
+    parser.add_argument("--checkpoint-every", type=int, default=5, help="evaluation points between checkpoints")
+    parser.add_argument(
+        "--checkpoint-minutes", type=float, default=0.0, help="also checkpoint between points this often (0: never)"
+    )
+    parser.add_argument(
+        "--keep-replay", action="store_true", help="keep a finished run's replay, to resume it to a larger budget"
+    )
+    parser.add_argument("--threads", type=int, default=0, help="torch threads per worker (0: default)")
 
 
 def metaworld_run_fields(args) -> dict:
@@ -313,6 +321,10 @@ def metaworld_run_fields(args) -> dict:
         "fast_render": args.fast_render,
         "overrides": parse_overrides(args.config),
         "env_kwargs": parse_overrides(args.env_kwarg),
+        "checkpoint_every": args.checkpoint_every,
+        "checkpoint_minutes": args.checkpoint_minutes,
+        "keep_replay": args.keep_replay,
+        "threads": args.threads,
     }
 
 

@@ -218,3 +218,23 @@ def test_ablations_script_runs_variants_side_by_side(tmp_path):
     assert "ours_mwm" in stdout and "ours_mwm-cls" in stdout
     assert (tmp_path / "runs" / "mwm-cls_metaworld_reach_seed0" / "result.json").exists()
     assert (tmp_path / "curves.png").exists()
+
+
+def test_shrink_variants_follow_the_preset_they_change(monkeypatch):
+    import pathlib
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import ablations
+
+    # The feature loss weighted as if summed over the paper's 256 channels: x2 at small, unchanged at paper size.
+    assert ablations.variant_overrides("mwm-feature-256", "small", {}) == {"reconstruction_scale": 2.0}
+    assert ablations.variant_overrides("mwm-feature-256", "metaworld", {}) == {"reconstruction_scale": 1.0}
+    assert ablations.variant_overrides("mwm-feature-256", "small", {"ae_width": 64}) == {
+        "reconstruction_scale": 4.0,
+        "ae_width": 64,
+    }
+    assert ablations.variant_overrides("mwm-ae-batch-x4", "small", {}) == {"ae_batch_size": 512}
+    # --config wins over a variant's own change.
+    assert ablations.variant_overrides("mwm-cls", "small", {"wm_input": "all"}) == {"wm_input": "all"}
+    with pytest.raises(TypeError, match="Unknown MWM option"):
+        ablations.variant_overrides("mwm-feature-256", "small", {"no_such_option": 1})

@@ -338,6 +338,38 @@ def test_gradient_isolation_between_the_four_optimisers():
     assert not all(torch.equal(a, b) for a, b in zip(before_actor, ac.actor.parameters()))
 
 
+def test_world_model_loss_weights_each_term_by_its_scale():
+    # The authors' loss_scales: the total is kl + feature * reconstruction + reward * reward + discount * discount,
+    # while the logged terms stay unweighted.
+    torch.manual_seed(0)
+    policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(discount_head=True))
+    batch = random_batch()
+    batch["is_terminal"][0, -1] = 1
+    inputs, target = policy.model_inputs(batch["observation"])
+    args = (inputs, target, batch["action"], batch["reward"], batch["is_first"], batch["is_terminal"])
+    totals, terms = [], []
+    for scales in ((1.0, 1.0, 1.0), (2.0, 3.0, 0.5)):
+        policy.world_model.config = policy.config.replace(
+            reconstruction_scale=scales[0], reward_scale=scales[1], discount_scale=scales[2]
+        )
+        torch.manual_seed(1)  # the same posterior samples
+        loss, _, metrics = policy.world_model.loss(*args)
+        parts = [metrics[k].item() for k in ("kl_loss", "reconstruction_loss", "reward_loss", "discount_loss")]
+        totals.append(loss.item())
+        terms.append(parts)
+    np.testing.assert_allclose(terms[0], terms[1], rtol=1e-6)
+    kl, reconstruction, reward, discount = terms[0]
+    assert min(reconstruction, reward, discount) > 0
+    np.testing.assert_allclose(totals[0], kl + reconstruction + reward + discount, rtol=1e-5)
+    np.testing.assert_allclose(totals[1], kl + 2.0 * reconstruction + 3.0 * reward + 0.5 * discount, rtol=1e-5)
+
+
+@pytest.mark.parametrize("value", [-1.0, float("nan"), "2", True])
+def test_loss_scales_must_be_numbers_at_least_zero(value):
+    with pytest.raises(ValueError, match="reconstruction_scale must be a number >= 0"):
+        tiny_config(reconstruction_scale=value)
+
+
 def test_target_critic_hard_copied_every_n_updates():
     policy = MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(target_update_every=3))
     ac = policy.actor_critic

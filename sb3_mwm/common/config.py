@@ -68,6 +68,14 @@ class MWMConfig:
     """Predict episode continuation (RLBench, with early termination)."""
     kl_balance: float = 0.8
     kl_scale: float = 1.0
+    reconstruction_scale: float = 1.0
+    """Weight of the reconstruction term: MWM's token-feature loss (the authors' ``loss_scales.feature``), summed
+    over the ``ae_width`` channels, so its weight against the KL and reward terms scales with the width;
+    DreamerV2's pixel loss (their implicit ``image: 1.0``), summed over the same pixels at every size."""
+    reward_scale: float = 1.0
+    """Weight of the reward head's loss (the authors' ``loss_scales.reward``)."""
+    discount_scale: float = 1.0
+    """Weight of the discount head's loss (``loss_scales.discount``; DreamerV2 uses 5.0 on Atari)."""
     free_bits: float = 0.01
     free_bits_per_element: bool = True
     """MWM clips each (batch, time) KL at ``free_bits``; DreamerV2 clips the batch mean."""
@@ -148,6 +156,10 @@ class MWMConfig:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not 0.0 <= self.mask_ratio < 1.0:
             raise ValueError(f"mask_ratio must be in [0, 1), got {self.mask_ratio}")
+        for name in ("kl_scale", "reconstruction_scale", "reward_scale", "discount_scale", "ae_reward_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0.0:
+                raise ValueError(f"{name} must be a number >= 0, got {getattr(self, name)!r}")
 
     def replace(self, **overrides) -> MWMConfig:
         """A copy with ``overrides`` applied; unknown names are an error."""

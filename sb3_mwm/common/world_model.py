@@ -75,7 +75,7 @@ class WorldModel(nn.Module):
         is_terminal: torch.Tensor,
         state: State | None = None,
     ) -> tuple[torch.Tensor, State, dict[str, torch.Tensor]]:
-        """Paper eq. 14 on a (B, T) batch -> (loss, posterior states, metrics)."""
+        """Paper eq. 14 on a (B, T) batch -> (loss, posterior states, metrics); the metrics' terms are unweighted."""
         config = self.config
         embed = self.encoder(inputs)  # (B, T, E)
         post, prior = self.rssm.observe(embed, action, is_first, state)
@@ -89,7 +89,7 @@ class WorldModel(nn.Module):
             reward_loss = 0.5 * F.mse_loss(reward_pred, reward)
         else:  # MWM: squared error in symlog space
             reward_loss = F.mse_loss(reward_pred, symlog(reward))
-        loss = kl_loss + reconstruction + reward_loss
+        loss = kl_loss + config.reconstruction_scale * reconstruction + config.reward_scale * reward_loss
         metrics = {
             "model_loss": loss.detach(),
             "kl_loss": kl_loss.detach(),
@@ -102,7 +102,7 @@ class WorldModel(nn.Module):
         if self.discount_head is not None:
             continues = 1.0 - is_terminal.float()
             discount_loss = F.binary_cross_entropy_with_logits(self.discount_head(feature).squeeze(-1), continues)
-            loss = loss + discount_loss
+            loss = loss + config.discount_scale * discount_loss
             metrics["discount_loss"] = discount_loss.detach()
             metrics["model_loss"] = loss.detach()
         return loss, post, metrics
