@@ -311,6 +311,32 @@ def test_auto_precision_follows_native_bf16_and_cannot_be_fooled(fresh_bf16_chec
     assert precision.resolve_amp("none", "cpu") == "none"
 
 
+def test_a_probe_stretched_once_by_a_busy_machine_does_not_pick_fp32(fresh_bf16_check, monkeypatch):
+    precision = fresh_bf16_check
+    monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: ["avx512_bf16"])
+    ratios = iter([36.0, 0.5])  # one timing preempted, then the real one
+    monkeypatch.setattr(precision, "bf16_to_fp32_time_ratio", lambda: next(ratios))
+    assert precision.native_bf16("cpu") is True
+    precision.native_bf16.cache_clear()
+    calls = []
+    monkeypatch.setattr(precision, "bf16_to_fp32_time_ratio", lambda: calls.append(1) or 40.0)
+    assert precision.native_bf16("cpu") is False and len(calls) == precision.PROBE_TRIES  # emulated every time
+
+
+def test_the_bf16_probe_times_one_core_and_restores_the_threads(monkeypatch):
+    from sb3_mwm.common import precision
+
+    threads = torch.get_num_threads()
+    seen = []
+    monkeypatch.setattr(precision, "_matmul_seconds", lambda *args: seen.append(torch.get_num_threads()) or 1.0)
+    torch.set_num_threads(2)
+    try:
+        assert precision.bf16_to_fp32_time_ratio() == 1.0
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_explicit_bf16_on_an_emulating_cpu_warns_with_the_slowdown(fresh_bf16_check, monkeypatch):
     precision = fresh_bf16_check
     monkeypatch.setattr(precision, "cpu_bf16_flags", lambda: [])

@@ -26,6 +26,7 @@ EMULATED_BF16_SLOWDOWN = 40
 # product takes only ~50 us here and a busy machine can stretch one timing several-fold (a 1.5x
 # threshold once picked fp32 on the AMX machine).
 NATIVE_BF16_MAX_RATIO = 8.0
+PROBE_TRIES = 3
 AMP_CHOICES = ("none", "bf16", "fp16", "auto")
 
 
@@ -69,8 +70,15 @@ def _matmul_seconds(dtype: torch.dtype, size: int, repeats: int) -> float:
 
 
 def bf16_to_fp32_time_ratio(size: int = 256, repeats: int = 5) -> float:
-    """Time of a ``size``² bf16 matmul over an fp32 one on this CPU (best of ``repeats``; ~50 ms where emulated)."""
-    return _matmul_seconds(torch.bfloat16, size, repeats) / _matmul_seconds(torch.float32, size, repeats)
+    """Time of a ``size``² bf16 matmul over an fp32 one on one core (best of ``repeats``; ~50 ms where emulated)."""
+    # On one thread: where another process holds a core, a product split over every core waits for its
+    # descheduled thread (one such bf16 timing read 7.9 ms against 0.2 ms on one thread, two runs beside it).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _matmul_seconds(torch.bfloat16, size, repeats) / _matmul_seconds(torch.float32, size, repeats)
+    finally:
+        torch.set_num_threads(threads)
 
 
 @functools.cache
@@ -78,7 +86,7 @@ def native_bf16(device_type: str = "cpu") -> bool:
     """Whether ``device_type`` (``"cpu"`` or ``"cuda"``) runs bf16 natively, not emulated.
 
     CUDA: the GPU's own bf16 support. CPU: the flags say bf16 (where the OS shows them) *and* a
-    timed matmul in bf16 is not much slower than in fp32.
+    timed matmul in bf16 is not much slower than in fp32 (in one of up to three tries).
     """
     if device_type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
@@ -87,7 +95,8 @@ def native_bf16(device_type: str = "cpu") -> bool:
     flags = cpu_bf16_flags()
     if flags is not None and not flags:
         return False
-    return bf16_to_fp32_time_ratio() <= NATIVE_BF16_MAX_RATIO
+    # Up to three probes: a busy machine can stretch one, where emulation is slow every time.
+    return any(bf16_to_fp32_time_ratio() <= NATIVE_BF16_MAX_RATIO for _ in range(PROBE_TRIES))
 
 
 def device_name(device: torch.device | str) -> str:
