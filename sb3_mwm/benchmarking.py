@@ -854,7 +854,8 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
             ]
             cells.append(f"{np.mean(values):{digits}}" if values else "—")
         cells.append(" / ".join(f"{r.get('seconds', float('nan')) / 60:.0f}" for r in runs))
-        cells.append(" / ".join(sorted({str(r.get("amp")) for r in runs})))
+        amps = [str(r.get("amp")) for r in runs]  # one value where the seeds agree, else per seed, as the minutes
+        cells.append(amps[0] if len(set(amps)) == 1 else " / ".join(amps))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

@@ -117,6 +117,9 @@ def test_points_table_reads_short_runs_point_by_point():
     row = lines[-1]
     assert row.startswith("| window-close | mwm | 2 | 0.00 (0.00 / 0.00) | 0.50 (0.60 / 0.40) | 0.90 (1.00 / 0.80) |")
     assert row.endswith("| 1.00 | 0.90 | 90 / 90 | bf16 |")  # the authors' means at 50K env steps
+    # Precision per seed, in the minutes' order, where the seeds differ.
+    runs[0]["amp"], runs[1]["amp"], runs[0]["seconds"] = "none", "bf16", 9000.0
+    assert points_table(runs, load_reference())[-1].endswith("| 150 / 90 | none / bf16 |")
 
 
 def test_paper_curves_are_cut_at_each_tasks_last_evaluated_step():
