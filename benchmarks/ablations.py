@@ -52,11 +52,16 @@ TRANSFER = {"mwm-frozen-transfer", "mwm-transfer"}
 
 
 def variant_overrides(variant: str, preset: str, overrides: dict) -> dict:
-    """The config overrides of ``variant`` on ``preset``; ``overrides`` (--config) win over the variant's."""
+    """The config overrides of ``variant`` on ``preset``; ``overrides`` (--config) win over the variant's.
+
+    Every variant's result is resolved here, so an unknown or invalid option stops the script before any run
+    starts (not in a worker)."""
     changes = VARIANTS[variant][1]
     if callable(changes):
         changes = changes(get_config(preset, **overrides))
-    return {**changes, **overrides}
+    merged = {**changes, **overrides}
+    get_config(preset, **merged)
+    return merged
 
 
 def main(argv=None) -> None:
@@ -75,17 +80,14 @@ def main(argv=None) -> None:
     for variant in args.variants:
         algo = VARIANTS[variant][0]
         fields = metaworld_run_fields(args)
-        try:
+        try:  # an unknown or invalid --config option, or an unknown task
             fields["overrides"] = variant_overrides(variant, args.preset, fields["overrides"])
-        except (TypeError, ValueError) as error:  # an unknown or invalid --config option
-            raise SystemExit(str(error)) from error
-        if variant in TRANSFER:
-            fields["overrides"]["autoencoder_from"] = args.autoencoder_from
-        try:
+            if variant in TRANSFER:
+                fields["overrides"]["autoencoder_from"] = args.autoencoder_from
             specs += metaworld_specs(
                 args.tasks, args.seeds, args.budget_scale, algo=algo, label=variant, command=command, **fields
             )
-        except ValueError as error:
+        except (TypeError, ValueError) as error:
             raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs: variants {args.variants} x tasks {args.tasks} x seeds {args.seeds}")
     results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)

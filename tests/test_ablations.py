@@ -238,3 +238,7 @@ def test_shrink_variants_follow_the_preset_they_change(monkeypatch):
     assert ablations.variant_overrides("mwm-cls", "small", {"wm_input": "all"}) == {"wm_input": "all"}
     with pytest.raises(TypeError, match="Unknown MWM option"):
         ablations.variant_overrides("mwm-feature-256", "small", {"no_such_option": 1})
+    with pytest.raises(TypeError, match="Unknown MWM option"):  # fixed variants too, before any run starts
+        ablations.variant_overrides("mwm", "small", {"no_such_option": 1})
+    with pytest.raises(ValueError, match="mask_ratio must be in"):
+        ablations.variant_overrides("mwm-cls", "small", {"mask_ratio": 1.5})

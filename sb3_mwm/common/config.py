@@ -159,7 +159,7 @@ class MWMConfig:
         for name in ("kl_scale", "reconstruction_scale", "reward_scale", "discount_scale", "ae_reward_scale"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0.0:
-                raise ValueError(f"{name} must be a number >= 0, got {getattr(self, name)!r}")
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
 
     def replace(self, **overrides) -> MWMConfig:
         """A copy with ``overrides`` applied; unknown names are an error."""
