@@ -38,7 +38,8 @@ def load_run_model(folder: pathlib.Path):
 
 
 def table(records: list[dict]) -> list[str]:
-    """Markdown rows: one per (model, episodes) pair."""
+    """Markdown rows: one per (model, episodes) pair, runs named by their method where that tells them apart."""
+    names = short_names(sorted({r["model"] for r in records} | {r["episodes_of"] for r in records}))
     lines = [
         "| model (policy steps) | episodes of | steps | mean / max reward | reward R² (filter) | "
         "AE reward R², masked / unmasked | target expl., episode / overall "
@@ -52,7 +53,7 @@ def table(records: list[dict]) -> list[str]:
         r2 = " / ".join(f"{o['reward_r2'][h]:.2f}" for h in (0, 4, len(o["reward_r2"]) - 1))
         expl = f"{o['target_explained'][-1]:.2f} / {o['target_explained_overall'][-1]:.2f}"
         lines.append(
-            f"| {r['model']} ({r['model_steps'] // 1000}K) | {r['episodes_of']} | {r['steps']:,} | "
+            f"| {names[r['model']]} ({r['model_steps'] // 1000}K) | {names[r['episodes_of']]} | {r['steps']:,} | "
             f"{r['mean_reward']:.2f} / {r['max_reward']:.2f} | {f['reward_r2']:.2f} | {ae_cell} | "
             f"{f['target_explained']:.2f} / {f['target_explained_overall']:.2f} | "
             f"{f['kl']:.2f} | {f['value_corr']:.2f} | {r2} | {expl} | "
@@ -127,7 +128,7 @@ def main(argv=None) -> list[dict]:
             print(table(records[-1:])[-1], flush=True)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    lines = table(records)
+    lines = [f"Runs: {', '.join(f'`{folder.name}`' for folder in folders)}.", "", *table(records)]
     (out / "diagnostics.md").write_text("\n".join(lines) + "\n")
     plot(records, out / "diagnostics.png")
     record = {

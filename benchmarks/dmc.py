@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_mwm.benchmarking import RunSpec, add_run_arguments, run_all, summarize
+from sb3_mwm.benchmarking import RunSpec, add_run_arguments, check_overrides, run_all, summarize
 from sb3_mwm.common.config import parse_overrides
 from sb3_mwm.envs import DMC_TASKS
 
@@ -26,6 +26,11 @@ def main(argv=None) -> None:
     unknown = sorted(set(args.tasks) - set(DMC_TASKS))
     if unknown:
         raise SystemExit(f"Unknown DMC task(s) {unknown}; known: {', '.join(DMC_TASKS)}")
+    try:  # a bad --config option stops here, not in every worker
+        overrides = parse_overrides(args.config)
+        check_overrides(args.algo, args.preset, "DMCWalkerWalk-v0", overrides)
+    except (TypeError, ValueError) as error:
+        raise SystemExit(str(error)) from error
     specs = [
         RunSpec(
             env_id=f"DMC{task}-v0",
@@ -40,7 +45,7 @@ def main(argv=None) -> None:
             first_eval=args.eval_every,
             eval_episodes=args.eval_episodes,
             eval_protocol=args.eval_protocol,
-            overrides=parse_overrides(args.config),
+            overrides=overrides,
         )
         for task in args.tasks
         for seed in args.seeds

@@ -92,7 +92,7 @@ def main(argv=None) -> None:
             command=command_line("benchmarks/metaworld50.py", argv),
             **metaworld_run_fields(args),
         )
-    except ValueError as error:
+    except (TypeError, ValueError) as error:  # an unknown task, a bad --config option
         raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs ({len(args.tasks)} tasks x {len(args.seeds)} seeds), {args.algo}, preset {args.preset}")
     results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)

@@ -239,16 +239,55 @@ class RunSpec:
         return [step // self.action_repeat for step in env_steps]
 
 
+def check_overrides(algo: str, preset: str | None, env_id: str, overrides: dict) -> None:
+    """Raise ``ValueError`` naming the problem if ``overrides`` (a run's ``--config``) hold a name that is neither a
+    config field nor an argument of the algorithm, or a value the config rejects: a script checks its runs with this
+    before any starts, so that a bad option stops it with its message instead of a traceback in every worker."""
+    import inspect
+
+    from sb3_mwm import MWM, DreamerV2
+    from sb3_mwm.common.algorithm import preset_for
+    from sb3_mwm.common.config import MWMConfig, get_config
+
+    algorithms = {"mwm": MWM, "dreamerv2": DreamerV2}
+    if algo not in algorithms:
+        raise ValueError(f"Unknown algorithm {algo!r}; choose one of {sorted(algorithms)}")
+    algorithm = algorithms[algo]
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    arguments = {  # the keyword arguments of our classes' constructors (SB3's own are not passed on)
+        name
+        for cls in algorithm.__mro__
+        if cls.__module__.startswith("sb3_mwm") and "__init__" in vars(cls)
+        for name, parameter in inspect.signature(cls.__init__).parameters.items()
+        if parameter.kind in named
+    } - {"self", "policy", "env", "preset", "seed", "device"}
+    fields = {field.name for field in dataclasses.fields(MWMConfig)}
+    config = {key: value for key, value in overrides.items() if key in fields or key not in arguments}
+    preset = preset or preset_for(env_id)
+    try:
+        get_config(preset, **{**algorithm.preset_defaults(preset), **config})
+    except TypeError as error:  # unknown names
+        raise ValueError(f"{error}; or an argument of {algorithm.__name__}: {sorted(arguments - fields)}") from error
+
+
 def metaworld_specs(tasks: list[str], seeds: list[int], budget_scale: float = 1.0, **common) -> list[RunSpec]:
     """Run specs for Meta-World ``tasks`` x ``seeds`` at the paper's budgets times ``budget_scale``.
 
-    ``common`` holds the other :class:`RunSpec` fields; unknown task names are an error.
+    ``common`` holds the other :class:`RunSpec` fields; unknown task names and bad ``overrides`` (see
+    :func:`check_overrides`) are an error.
     """
     from sb3_mwm.envs import METAWORLD_BUDGETS, METAWORLD_TASKS, metaworld_env_id
 
     unknown = sorted(set(tasks) - set(METAWORLD_BUDGETS))
     if unknown:
         raise ValueError(f"Unknown Meta-World task(s) {unknown}; known: {', '.join(METAWORLD_TASKS)}")
+    if tasks:
+        check_overrides(
+            common.get("algo", RunSpec.algo),
+            common.get("preset"),
+            metaworld_env_id(tasks[0]),
+            common.get("overrides", {}),
+        )
     first_eval = common.get("first_eval", RunSpec.first_eval)
     return [
         RunSpec(

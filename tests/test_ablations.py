@@ -47,6 +47,24 @@ def test_bad_option_values_are_clear_errors():
         get_config("tiny", wm_input="mean")
     with pytest.raises(ValueError, match="mask_ratio must be in"):
         get_config("tiny", mask_ratio=1.0)
+    # Types, sizes and ranges too, before any network is built.
+    for bad, message in [
+        ({"batch_size": 0}, "batch_size must be >= 1"),
+        ({"batch_size": 8.5}, "batch_size must be an integer, got 8.5"),
+        ({"amp": True}, "amp must be a string"),
+        ({"compile": "yes"}, "compile must be True or False"),
+        ({"model_lr": -1e-4}, "model_lr must be a number >= 0"),
+        ({"free_bits": float("nan")}, "free_bits must be a number >= 0"),
+        ({"gamma": 1.5}, r"gamma must be in \[0, 1\]"),
+        ({"reward_norm_momentum": 1.0}, "reward_norm_momentum must be in"),
+        ({"actor_min_std": 2.0}, "actor_min_std 2.0 exceeds actor_max_std"),
+        ({"stem_channels": (8, 16)}, "stem_channels must be three positive ints"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            get_config("tiny", **bad)
+    # A whole float (1e6 from a YAML file) stands for an int; None turns the reward normalisation off.
+    config = get_config("tiny", buffer_size=1e6, reward_norm_momentum=None, mlp_ratio=4)
+    assert config.buffer_size == 1_000_000 and isinstance(config.buffer_size, int)
 
 
 def test_pixel_masking_keeps_the_right_number_of_patches():

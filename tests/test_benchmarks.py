@@ -284,6 +284,40 @@ def test_run_one_stops_and_continues(tmp_path, keep_replay):
     assert run_one(longer) == extended  # finished at the larger budget: nothing more to do
 
 
+def test_diagnose_reads_each_model_on_each_runs_episodes(tmp_path, monkeypatch):
+    # benchmarks/diagnose.py on two finished tiny runs that kept their replays: 2 models x 2 runs' episodes.
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import diagnose
+
+    specs = [
+        _tiny_reach_spec(tmp_path, seed=0, algo=algo, budget=300, keep_replay=True) for algo in ("mwm", "dreamerv2")
+    ]
+    for spec in specs:
+        run_one(spec)
+    folders = [str(spec.folder) for spec in specs]
+    out = tmp_path / "diagnostics"
+    records = diagnose.main([*folders, "--episodes", "2", "--out", str(out)])
+    assert [(r["model"], r["episodes_of"]) for r in records] == [
+        (a.name, b.name) for a in (specs[0].folder, specs[1].folder) for b in (specs[0].folder, specs[1].folder)
+    ]
+    assert all(r["steps"] == 2 * 51 and r["model_steps"] == 150 for r in records)  # 50 steps + the first frame
+    lines = (out / "diagnostics.md").read_text().splitlines()
+    assert lines[0] == f"Runs: `{specs[0].name}`, `{specs[1].name}`."
+    rows = [line.split(" | ")[:2] for line in lines[4:]]  # runs named by their method in the table
+    assert rows == [
+        ["| mwm (0K)", "mwm"],
+        ["| mwm (0K)", "dreamerv2"],
+        ["| dreamerv2 (0K)", "mwm"],
+        ["| dreamerv2 (0K)", "dreamerv2"],
+    ]
+    record = json.loads((out / "diagnostics.json").read_text())
+    assert record["command"].startswith("python benchmarks/diagnose.py") and record["cpu_model"]
+    assert len(record["results"]) == 4 and (out / "diagnostics.png").stat().st_size > 0
+    shutil.rmtree(specs[1].folder / "replay")
+    with pytest.raises(SystemExit, match="no saved replay"):
+        diagnose.main([*folders, "--out", str(out)])
+
+
 def test_metaworld_specs_use_the_papers_budgets():
     from sb3_mwm.benchmarking import metaworld_specs
 
@@ -298,6 +332,29 @@ def test_metaworld_specs_use_the_papers_budgets():
     assert metaworld_specs(["reach"], [0], budget_scale=0.01)[0].budget == 10_000  # never below the first eval
     with pytest.raises(ValueError, match="Unknown Meta-World task"):
         metaworld_specs(["pusj"], [0])
+
+
+def test_a_bad_config_option_stops_a_script_before_any_run_starts(tmp_path, monkeypatch):
+    from sb3_mwm.benchmarking import check_overrides, metaworld_specs
+
+    # Config fields and the algorithm's own arguments pass; unknown names and bad values are errors naming them.
+    check_overrides("mwm", "small", "MetaWorldReach-v2", {"autoencoder_from": "m.zip", "batch_size": 8})
+    with pytest.raises(ValueError, match=r"Unknown MWM option\(s\) \['bad_opt'\].*argument of MWM: .*autoencoder_from"):
+        metaworld_specs(["reach"], [0], algo="mwm", preset="small", overrides={"bad_opt": 1})
+    with pytest.raises(ValueError, match=r"\['autoencoder_from'\]"):  # MWM's argument, not DreamerV2's
+        metaworld_specs(["reach"], [0], algo="dreamerv2", overrides={"autoencoder_from": "m.zip"})
+    with pytest.raises(ValueError, match="batch_size must be >= 1"):
+        metaworld_specs(["reach"], [0], overrides={"batch_size": 0})
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import dmc
+    import metaworld50
+
+    common = ["--seeds", "0", "--preset", "tiny", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match="mask_ratio must be in"):
+        metaworld50.main(["--tasks", "reach", *common, "-c", "mask_ratio=1.5"])
+    with pytest.raises(SystemExit, match="horizon must be an integer"):
+        dmc.main(["--tasks", "WalkerWalk", *common, "-c", "horizon=2.5"])
+    assert not any(tmp_path.iterdir())  # no run started
 
 
 @pytest.fixture

@@ -366,7 +366,7 @@ def test_world_model_loss_weights_each_term_by_its_scale():
 
 @pytest.mark.parametrize("value", [-1.0, float("nan"), "2", True])
 def test_loss_scales_must_be_numbers_at_least_zero(value):
-    with pytest.raises(ValueError, match="reconstruction_scale must be a number >= 0"):
+    with pytest.raises(ValueError, match="reconstruction_scale must be a number"):
         tiny_config(reconstruction_scale=value)
 
 

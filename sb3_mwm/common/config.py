@@ -4,7 +4,23 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
+
+POSITIVE_INTS = (
+    *("image_size", "patch_size", "ae_width", "ae_depth", "ae_heads", "ae_decoder_width", "ae_decoder_depth"),
+    *("ae_decoder_heads", "ae_batch_size", "wm_width", "wm_depth", "wm_heads", "wm_decoder_depth", "wm_decoder_heads"),
+    *("deter", "hidden", "stoch", "classes", "units", "mlp_layers", "batch_size", "batch_length", "horizon"),
+    *("target_update_every", "train_every", "buffer_size", "cnn_depth"),
+)
+"""Sizes and periods of :class:`MWMConfig` that must be at least 1."""
+NONNEGATIVE = (
+    *("ae_warmup", "ae_init_updates", "pretrain_updates", "learning_starts", "free_bits", "actor_entropy"),
+    *("ae_lr", "model_lr", "actor_lr", "critic_lr", "ae_weight_decay", "model_weight_decay", "ac_weight_decay"),
+    *("adam_eps", "grad_clip", "kl_scale", "reconstruction_scale", "reward_scale", "discount_scale"),
+    "ae_reward_scale",
+)
+"""Counts, rates and weights of :class:`MWMConfig` that must be at least 0."""
 
 
 @dataclass
@@ -144,6 +160,7 @@ class MWMConfig:
     preset: str = field(default="metaworld")
 
     def __post_init__(self):
+        self._check_types()
         choices = {
             "mask_type": ("conv", "pixel"),
             "wm_input": ("all", "cls"),
@@ -156,10 +173,51 @@ class MWMConfig:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not 0.0 <= self.mask_ratio < 1.0:
             raise ValueError(f"mask_ratio must be in [0, 1), got {self.mask_ratio}")
-        for name in ("kl_scale", "reconstruction_scale", "reward_scale", "discount_scale", "ae_reward_scale"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0.0:
-                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        for name in POSITIVE_INTS:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in NONNEGATIVE:
+            if not getattr(self, name) >= 0:  # also NaN
+                raise ValueError(f"{name} must be a number >= 0, got {getattr(self, name)!r}")
+        for name in ("gamma", "lambda_", "kl_balance"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if self.reward_norm_momentum is not None and not 0.0 <= self.reward_norm_momentum < 1.0:
+            raise ValueError(f"reward_norm_momentum must be in [0, 1) or None, got {self.reward_norm_momentum!r}")
+        if not self.mlp_ratio > 0 or not self.actor_min_std > 0:
+            raise ValueError(f"mlp_ratio and actor_min_std must be > 0, got {self.mlp_ratio!r}, {self.actor_min_std!r}")
+        if self.actor_std_form == "mwm" and not self.actor_min_std <= self.actor_max_std:
+            raise ValueError(f"actor_min_std {self.actor_min_std} exceeds actor_max_std {self.actor_max_std}")
+        if len(self.stem_channels) != 3 or any(
+            isinstance(c, bool) or not isinstance(c, numbers.Integral) or c < 1 for c in self.stem_channels
+        ):
+            raise ValueError(
+                f"stem_channels must be three positive ints (one per stride-2 conv), got {self.stem_channels!r}"
+            )
+
+    def _check_types(self) -> None:
+        """Each field holds its default's type (an int may stand for a float, a whole float such as 1e6 for an
+        int), so that a ``--config batch_size=8.5`` or ``amp=True`` is an error here, not in a network."""
+        for f in dataclasses.fields(self):
+            value, default = getattr(self, f.name), f.default
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+            elif isinstance(default, int):
+                if isinstance(value, float) and value.is_integer():  # 1e6 from a YAML file or --config
+                    value = int(value)
+                    setattr(self, f.name, value)
+                ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+            elif isinstance(default, float):
+                ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+                ok = ok or (value is None and f.name == "reward_norm_momentum")
+            elif isinstance(default, str):
+                ok = isinstance(value, str)
+            else:  # stem_channels: checked above
+                ok = isinstance(value, (tuple, list))
+            if not ok:
+                kinds = {bool: "True or False", int: "an integer", float: "a number", str: "a string"}
+                kind = kinds.get(type(default), "a tuple")
+                raise ValueError(f"{f.name} must be {kind}, got {value!r} ({type(value).__name__})")
 
     def replace(self, **overrides) -> MWMConfig:
         """A copy with ``overrides`` applied; unknown names are an error."""
