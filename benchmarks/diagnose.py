@@ -42,10 +42,11 @@ def table(records: list[dict]) -> list[str]:
     names = short_names(sorted({r["model"] for r in records} | {r["episodes_of"] for r in records}))
     lines = [
         "| model (policy steps) | episodes of | steps | mean / max reward | reward R² (filter) | "
+        "symlog R² / top-10 % mean, error | "
         "AE reward R², masked / unmasked | target expl., episode / overall "
         "(filter) | KL | value corr | reward R² open loop h1 / h5 / h15 | target expl. h15, episode / overall | "
         "imagined / real return (corr) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         f, o, ae = r["filtering"], r["open_loop"], r["autoencoder"]
@@ -54,7 +55,8 @@ def table(records: list[dict]) -> list[str]:
         expl = f"{o['target_explained'][-1]:.2f} / {o['target_explained_overall'][-1]:.2f}"
         lines.append(
             f"| {names[r['model']]} ({r['model_steps'] // 1000}K) | {names[r['episodes_of']]} | {r['steps']:,} | "
-            f"{r['mean_reward']:.2f} / {r['max_reward']:.2f} | {f['reward_r2']:.2f} | {ae_cell} | "
+            f"{r['mean_reward']:.2f} / {r['max_reward']:.2f} | {f['reward_r2']:.2f} | "
+            f"{f['reward_r2_symlog']:.2f} / {f['reward_top']:.1f}, {f['reward_bias_top']:+.1f} | {ae_cell} | "
             f"{f['target_explained']:.2f} / {f['target_explained_overall']:.2f} | "
             f"{f['kl']:.2f} | {f['value_corr']:.2f} | {r2} | {expl} | "
             f"{o['predicted_return']:.1f} / {o['real_return']:.1f} ({o['return_corr']:.2f}) |"

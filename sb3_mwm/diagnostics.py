@@ -4,7 +4,10 @@
 measures, in the units both methods share, what the logged losses cannot compare across methods:
 
 - **filtering** (posterior over the whole episode): the reward head's R² and correlation with the real
-  reward, the decoder's explained variance of its own reconstruction target (MWM: the AE's tokens;
+  reward, its R² in symlog space (the space MWM's reward loss works in, where the few large rewards weigh
+  little) and its mean error on the steps of the top tenth of the real rewards (``reward_bias_top``:
+  negative where the model under-predicts the rare large rewards that a task's progress brings), the
+  decoder's explained variance of its own reconstruction target (MWM: the AE's tokens;
   DreamerV2: pixels), KL(posterior ‖ prior) per step, and the critic's correlation with the real return;
 - **open loop** (``context`` observed steps, then ``horizon`` steps imagined with the recorded actions, the
   way the actor's imagination runs): reward R² and target explained variance at each imagined step, and
@@ -82,6 +85,19 @@ def discounted_sums(reward: np.ndarray, gamma: float, length: int | None = None)
     for k in range(length):
         out[..., : steps - k] += weights[k] * reward[..., k:]
     return out
+
+
+def _symlog(x: np.ndarray) -> np.ndarray:
+    return np.sign(x) * np.log1p(np.abs(x))
+
+
+def _top_rewards(pred: np.ndarray, true: np.ndarray, share: float = 0.1) -> dict[str, float]:
+    """Mean error (prediction - real) and mean real reward over the steps of the top ``share`` of real rewards."""
+    top = true >= np.quantile(true, 1.0 - share)
+    return {
+        "reward_top": float(true[top].mean()),
+        "reward_bias_top": float((pred[top] - true[top]).mean()),
+    }
 
 
 def _r2(pred: np.ndarray, true: np.ndarray) -> float:
@@ -224,6 +240,8 @@ def world_model_diagnostics(
             "reward_r2": _r2(filt["pred_reward"], filt["reward"]),
             "reward_corr": _corr(filt["pred_reward"], filt["reward"]),
             "reward_mae": float(np.abs(filt["pred_reward"] - filt["reward"]).mean()),
+            "reward_r2_symlog": _r2(_symlog(filt["pred_reward"]), _symlog(filt["reward"])),
+            **_top_rewards(filt["pred_reward"], filt["reward"]),
             "target_explained": 1.0 - filt["sse"].sum() / filt["sst"].sum(),
             "target_explained_overall": float(1.0 - filt["sse"].sum() / filtering_moments.sst()),
             "kl": float(filt["kl"].mean()),

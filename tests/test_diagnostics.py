@@ -73,6 +73,19 @@ def test_replay_episodes_skips_what_the_ring_overwrote(tmp_path):
         replay_episodes(tmp_path / "empty", 2)
 
 
+def test_reward_peaks_measured_apart_from_the_common_rewards():
+    from sb3_mwm.diagnostics import _r2, _symlog, _top_rewards
+
+    # Rare large rewards predicted at a quarter of their size: the raw R² says so, the symlog R² much less.
+    true = np.array([0.1] * 90 + [10.0] * 10) + np.linspace(0, 0.05, 100)
+    pred = np.where(true > 5, true / 4, true)
+    assert _r2(pred, true) < 0.4 and _r2(_symlog(pred), _symlog(true)) > 0.6
+    top = _top_rewards(pred, true)
+    assert top["reward_top"] == pytest.approx(true[90:].mean()) and top["reward_bias_top"] == pytest.approx(
+        -0.75 * true[90:].mean()
+    )
+
+
 def test_discounted_sums():
     reward = np.array([[1.0, 2.0, 3.0, 4.0]])
     np.testing.assert_allclose(discounted_sums(reward, 0.5), [[1 + 1 + 0.75 + 0.5, 2 + 1.5 + 1, 3 + 2, 4]])
@@ -139,6 +152,9 @@ def test_each_prediction_is_measured_against_its_own_step(tmp_path):
     for name in ("reward_r2", "reward_corr", "target_explained", "target_explained_overall", "value_corr"):
         assert filtering[name] == pytest.approx(1.0), name
     assert filtering["reward_mae"] == pytest.approx(0.0, abs=1e-6) and filtering["kl"] == pytest.approx(0.0)
+    assert filtering["reward_r2_symlog"] == pytest.approx(1.0) and filtering["reward_bias_top"] == pytest.approx(0.0)
+    rewards = reward_of(np.arange(1, 41))
+    assert filtering["reward_top"] == pytest.approx(rewards[rewards >= np.quantile(rewards, 0.9)].mean())
     for name in ("reward_r2", "target_explained", "target_explained_overall"):
         assert len(open_loop[name]) == 10 and np.allclose(open_loop[name], 1.0), name
     assert open_loop["return_r2"] == pytest.approx(1.0) and open_loop["return_ratio"] == pytest.approx(1.0)
