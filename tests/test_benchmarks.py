@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -313,9 +314,26 @@ def test_diagnose_reads_each_model_on_each_runs_episodes(tmp_path, monkeypatch):
     record = json.loads((out / "diagnostics.json").read_text())
     assert record["command"].startswith("python benchmarks/diagnose.py") and record["cpu_model"]
     assert len(record["results"]) == 4 and (out / "diagnostics.png").stat().st_size > 0
+    # reward_probe.py: the world model alone goes on with other loss weights; the run's files stay as they were.
+    import reward_probe
+
+    checkpoint = (specs[0].folder / "checkpoint.zip").read_bytes()
+    probe = ["--updates", "3", "--every", "2", "--episodes", "2"]
+    control = reward_probe.main([folders[0], "--out", str(tmp_path / "control.json"), *probe])
+    weighted = reward_probe.main([folders[0], "--out", str(tmp_path / "x10.json"), *probe, "-c", "reward_scale=10"])
+    assert [p["updates"] for p in weighted["points"]] == [0, 2, 3] and weighted["changes"] == {"reward_scale": 10}
+    assert weighted["points"][0] == control["points"][0]  # the same model and episodes before the first update
+    assert weighted["points"][1]["reward_r2"] != control["points"][1]["reward_r2"]  # the weight was applied
+    assert all(math.isfinite(p["reward_r2_symlog"]) for p in weighted["points"]) and weighted["run_policy_steps"] == 150
+    assert json.loads((tmp_path / "x10.json").read_text())["command"].startswith("python benchmarks/reward_probe.py")
+    assert (specs[0].folder / "checkpoint.zip").read_bytes() == checkpoint
+    with pytest.raises(SystemExit, match="may change"):
+        reward_probe.main([folders[0], "--out", str(tmp_path / "bad.json"), "-c", "batch_size=2"])
     shutil.rmtree(specs[1].folder / "replay")
     with pytest.raises(SystemExit, match="no saved replay"):
         diagnose.main([*folders, "--out", str(out)])
+    with pytest.raises(SystemExit, match="no saved replay"):
+        reward_probe.main([folders[1], "--out", str(tmp_path / "bad.json")])
 
 
 def test_metaworld_specs_use_the_papers_budgets():
