@@ -12,7 +12,10 @@ mwm-transfer (AE from another task's model, frozen or trained on, Fig. 15), drea
 
 Two variants test what a shrunk preset (``small``) changes on MWM's side only: mwm-feature-256 weights the
 world model's feature loss as if it summed over the paper's 256 AE channels (x2 at ``small``'s 128; the
-default at paper size), mwm-ae-batch-x4 trains the AE on 4x the preset's frames per update.
+default at paper size), mwm-ae-batch-x4 trains the AE on 4x the preset's frames per update. mwm-reward-x10
+weights the world model's reward loss 10x: the fair comparison's reward probe found the ``small`` MWM's
+reward model under-predicting the rare large rewards, and this weight lifting its fit
+(benchmarks/results/fair_cpu/README.md).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm-no-ae-reward": ("mwm", {"ae_reward_head": False}),
     "mwm-feature-256": ("mwm", lambda config: {"reconstruction_scale": 256 / config.ae_width}),
     "mwm-ae-batch-x4": ("mwm", lambda config: {"ae_batch_size": 4 * config.ae_batch_size}),
+    "mwm-reward-x10": ("mwm", {"reward_scale": 10.0}),
     "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),

@@ -252,6 +252,7 @@ def test_shrink_variants_follow_the_preset_they_change(monkeypatch):
         "ae_width": 64,
     }
     assert ablations.variant_overrides("mwm-ae-batch-x4", "small", {}) == {"ae_batch_size": 512}
+    assert ablations.variant_overrides("mwm-reward-x10", "small", {}) == {"reward_scale": 10.0}
     # --config wins over a variant's own change.
     assert ablations.variant_overrides("mwm-cls", "small", {"wm_input": "all"}) == {"wm_input": "all"}
     with pytest.raises(TypeError, match="Unknown MWM option"):
