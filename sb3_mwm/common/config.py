@@ -212,8 +212,10 @@ class MWMConfig:
                 ok = ok or (value is None and f.name == "reward_norm_momentum")
             elif isinstance(default, str):
                 ok = isinstance(value, str)
-            else:  # stem_channels: checked above
+            elif isinstance(default, tuple):  # stem_channels: its entries are checked in __post_init__
                 ok = isinstance(value, (tuple, list))
+            else:  # a field without a plain default (none yet): its own checks, if any
+                ok = True
             if not ok:
                 kinds = {bool: "True or False", int: "an integer", float: "a number", str: "a string"}
                 kind = kinds.get(type(default), "a tuple")
