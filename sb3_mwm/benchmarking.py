@@ -239,20 +239,26 @@ class RunSpec:
         return [step // self.action_repeat for step in env_steps]
 
 
+def algorithm_class(algo: str):
+    """The class of a run's ``algo`` (``"mwm"`` or ``"dreamerv2"``); other names are an error."""
+    from sb3_mwm import MWM, DreamerV2
+
+    algorithms = {"mwm": MWM, "dreamerv2": DreamerV2}
+    if algo not in algorithms:
+        raise ValueError(f"Unknown algorithm {algo!r}; choose one of {sorted(algorithms)}")
+    return algorithms[algo]
+
+
 def check_overrides(algo: str, preset: str | None, env_id: str, overrides: dict) -> None:
     """Raise ``ValueError`` naming the problem if ``overrides`` (a run's ``--config``) hold a name that is neither a
     config field nor an argument of the algorithm, or a value the config rejects: a script checks its runs with this
     before any starts, so that a bad option stops it with its message instead of a traceback in every worker."""
     import inspect
 
-    from sb3_mwm import MWM, DreamerV2
     from sb3_mwm.common.algorithm import preset_for
     from sb3_mwm.common.config import MWMConfig, get_config
 
-    algorithms = {"mwm": MWM, "dreamerv2": DreamerV2}
-    if algo not in algorithms:
-        raise ValueError(f"Unknown algorithm {algo!r}; choose one of {sorted(algorithms)}")
-    algorithm = algorithms[algo]
+    algorithm = algorithm_class(algo)
     named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
     arguments = {  # the keyword arguments of our classes' constructors (SB3's own are not passed on)
         name
@@ -451,7 +457,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     import gymnasium as gym
     import torch
 
-    from sb3_mwm import MWM, DreamerV2  # registers the envs too
+    import sb3_mwm  # noqa: F401  (registers the envs)
 
     if spec.eval_protocol not in EVAL_PROTOCOLS:
         raise ValueError(f"eval_protocol must be one of {sorted(EVAL_PROTOCOLS)}, got {spec.eval_protocol!r}")
@@ -465,7 +471,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     done = result is not None and all(point * spec.action_repeat in recorded for point in spec.eval_points())
     if done and result.get("finished"):
         return result
-    algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[spec.algo]
+    algorithm = algorithm_class(spec.algo)
     kwargs = {"fast_render": spec.fast_render} if spec.env_id.startswith(("MetaWorld", "DMC")) else {}
     checkpoint, replay = folder / "checkpoint.zip", folder / "replay"
     recovered = _recover_checkpoint(folder)

@@ -31,7 +31,7 @@ import pathlib
 import numpy as np
 import torch
 
-from sb3_mwm.common.distributions import categorical_kl, symexp
+from sb3_mwm.common.distributions import categorical_kl, symexp, symlog
 
 
 def replay_episodes(
@@ -85,10 +85,6 @@ def discounted_sums(reward: np.ndarray, gamma: float, length: int | None = None)
     for k in range(length):
         out[..., : steps - k] += weights[k] * reward[..., k:]
     return out
-
-
-def _symlog(x: np.ndarray) -> np.ndarray:
-    return np.sign(x) * np.log1p(np.abs(x))
 
 
 def _top_rewards(pred: np.ndarray, true: np.ndarray, share: float = 0.1) -> dict[str, float]:
@@ -240,7 +236,9 @@ def world_model_diagnostics(
             "reward_r2": _r2(filt["pred_reward"], filt["reward"]),
             "reward_corr": _corr(filt["pred_reward"], filt["reward"]),
             "reward_mae": float(np.abs(filt["pred_reward"] - filt["reward"]).mean()),
-            "reward_r2_symlog": _r2(_symlog(filt["pred_reward"]), _symlog(filt["reward"])),
+            "reward_r2_symlog": _r2(
+                *(symlog(torch.from_numpy(x)).numpy() for x in (filt["pred_reward"], filt["reward"]))
+            ),
             **_top_rewards(filt["pred_reward"], filt["reward"]),
             "target_explained": 1.0 - filt["sse"].sum() / filt["sst"].sum(),
             "target_explained_overall": float(1.0 - filt["sse"].sum() / filtering_moments.sst()),

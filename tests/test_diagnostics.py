@@ -74,7 +74,11 @@ def test_replay_episodes_skips_what_the_ring_overwrote(tmp_path):
 
 
 def test_reward_peaks_measured_apart_from_the_common_rewards():
-    from sb3_mwm.diagnostics import _r2, _symlog, _top_rewards
+    from sb3_mwm.common.distributions import symlog
+    from sb3_mwm.diagnostics import _r2, _top_rewards
+
+    def _symlog(x):
+        return symlog(torch.from_numpy(x)).numpy()
 
     # Rare large rewards predicted at a quarter of their size: the raw R² says so, the symlog R² much less.
     true = np.array([0.1] * 90 + [10.0] * 10) + np.linspace(0, 0.05, 100)
