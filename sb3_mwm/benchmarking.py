@@ -86,8 +86,8 @@ def _budget_label(budget: int) -> str:
 
 # --- provenance ---
 def environment_record(device: str, preset: str | None, amp: str | None = None) -> dict:
-    """Library versions, device (the CPU's model or GPU's name, its bf16 support), precision, git commit
-    and preset, stored with every result."""
+    """Library versions, device (the CPU's model or GPU's name, its bf16 support), torch's CPU threads,
+    precision, git commit and preset, stored with every result."""
     versions = {}
     for name in ("sb3-mwm", "torch", "stable-baselines3", "gymnasium", "metaworld", "mujoco", "dm-control"):
         try:
@@ -95,6 +95,8 @@ def environment_record(device: str, preset: str | None, amp: str | None = None) 
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
     commit, dirty = git_state()
+    import torch
+
     from sb3_mwm.common.precision import cpu_model, device_name, native_bf16
 
     device_type = device.split(":")[0]
@@ -104,6 +106,7 @@ def environment_record(device: str, preset: str | None, amp: str | None = None) 
         "device_name": device_name(device),
         "cpu_model": cpu_model(),
         "native_bf16": native_bf16(device_type),
+        "torch_threads": torch.get_num_threads(),  # timings on a CPU depend on it (OMP_NUM_THREADS, --threads)
         "amp": amp,
         "git_commit": commit,
         "git_dirty": dirty,

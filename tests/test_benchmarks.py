@@ -88,6 +88,7 @@ def test_smoke_run_writes_results_summary_and_plot(tmp_path):
     assert result["steps"] == [300, 500, 700, 900] and len(result["success_rates"]) == 4
     assert result["versions"]["metaworld"] == "3.1.1" and result["preset"] == "tiny" and result["device"] == "cpu"
     assert result["cpu_model"] and isinstance(result["native_bf16"], bool) and result["amp"] == "none"
+    assert result["torch_threads"] >= 1  # the worker's, as timings on a CPU depend on it
     assert result["seconds"] > 0
     assert result["command"] == " ".join(["python", "benchmarks/metaworld50.py", *SMOKE, "--out", str(tmp_path)])
     assert (tmp_path / "runs" / "mwm_metaworld_reach_seed0" / "logs" / "segment0" / "progress.csv").exists()
