@@ -80,6 +80,7 @@ def main(argv=None) -> dict:
     except (TypeError, ValueError) as error:
         raise SystemExit(str(error)) from error
     model.config = model.policy.config = model.policy.world_model.config = config  # the loss reads its weights here
+    # Its own in-memory buffer (not model.load_replay_buffer): the probe's seed, and never the run's disk storage.
     replay = SequenceReplayBuffer(
         model.buffer_size,
         model.observation_space,

@@ -290,6 +290,9 @@ def test_resume_continues_the_schedule(algo, tmp_path):
     rows_before = int(model.replay_buffer.count[0])
     ae_before, model_before = ae_updates(model), model.n_model_updates
 
+    offline = algo.load(tmp_path / "model")  # no env: the replay still loads, e.g. to read it offline
+    offline.load_replay_buffer(tmp_path / "replay")
+    assert int(offline.replay_buffer.count[0]) == rows_before
     loaded = algo.load(tmp_path / "model", env=PixelPointMass(episode_length=20))
     loaded.load_replay_buffer(tmp_path / "replay")
     sampled_randomly = []

@@ -202,7 +202,7 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
         self.replay_buffer = None  # allocated on first use (learn / load_replay_buffer), not for evaluation
 
     def _make_replay_buffer(self) -> SequenceReplayBuffer:
-        assert self.env is not None, "An env is needed to build the replay buffer"
+        # Built from saved attributes only (spaces, n_envs), so a model loaded without an env can load a replay.
         return SequenceReplayBuffer(
             self.buffer_size,
             self.observation_space,
