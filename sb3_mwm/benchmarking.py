@@ -488,6 +488,13 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             f"{finished}; resuming needs both. Move the folder away to start the run over."
         )
     extended = result is not None and result.get("finished") and not done
+    if extended and not checkpoint.exists():
+        # Only the record is left (e.g. copied from the repository onto a new machine): starting over would
+        # replace a finished run's record with a new run's.
+        raise RuntimeError(
+            f"{folder} holds a finished run's record but neither its checkpoint nor its replay; resuming it to a "
+            "larger budget needs both. Move the folder away to run it again from the start."
+        )
     if extended:  # a finished run resumed to a larger budget: training goes on with all of its data
         result["finished"] = False
         budgets = result.setdefault("budgets", [result["budget"]])

@@ -269,6 +269,13 @@ def test_run_one_stops_and_continues(tmp_path, keep_replay):
     if not keep_replay:
         with pytest.raises(RuntimeError, match="without keep_replay"):
             run_one(longer)
+        # Only the record left (copied onto a new machine): the finished record is kept, not started over.
+        (spec.folder / "checkpoint.zip").unlink()
+        record = (spec.folder / "result.json").read_text()
+        with pytest.raises(RuntimeError, match="neither its checkpoint nor its replay"):
+            run_one(longer)
+        assert (spec.folder / "result.json").read_text() == record
+        assert run_one(spec)["finished"]  # at its own budget the record alone says the run is done
         return
 
     def replay_rows(budget: int) -> list[int]:  # every policy step of the run, plus each episode's first frame
