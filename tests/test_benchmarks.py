@@ -1008,3 +1008,24 @@ def test_power_script_on_the_papers_curves(tmp_path):
     assert results[0]["reference_value"] > 0.8  # the paper: 0.84 at 50K on these four tasks
     record = json.loads((tmp_path / "p.json").read_text())
     assert record["command"].startswith("python benchmarks/power.py --steps 50000") and record["results"] == results
+
+
+def test_fair_restore_copies_only_finished_records(tmp_path):
+    records, out = tmp_path / "records", tmp_path / "out"
+    for run, finished in (("mwm_metaworld_reach_seed0", True), ("dreamerv2_metaworld_reach_seed0", False)):
+        (records / run).mkdir(parents=True)
+        (records / run / "result.json").write_text(json.dumps({"finished": finished, "steps": [10000]}))
+        (records / run / "training_log.csv").write_text("step\n1\n")
+    (out / "runs" / "kept").mkdir(parents=True)
+    script = ROOT / "benchmarks" / "fair_cpu_restore.sh"
+    env = {**os.environ, "RECORDS": str(records)}
+    done = subprocess.run(["bash", str(script), str(out)], env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    copied = out / "runs" / "mwm_metaworld_reach_seed0"
+    assert (copied / "result.json").read_text() == (records / copied.name / "result.json").read_text()
+    assert (copied / "training_log.csv").exists()
+    # A run in progress has no checkpoint here: it starts over, so its old record is not copied.
+    assert not (out / "runs" / "dreamerv2_metaworld_reach_seed0").exists() and (out / "runs" / "kept").is_dir()
+    (copied / "result.json").write_text("{}")  # a record already there is never replaced
+    subprocess.run(["bash", str(script), str(out)], env=env, check=True, capture_output=True, timeout=60)
+    assert (copied / "result.json").read_text() == "{}"
