@@ -445,7 +445,7 @@ def _segment_record(model) -> dict:
     return {
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "policy_steps": int(model.num_timesteps),
-        **{key: record[key] for key in ("git_commit", "git_dirty", "device_name", "cpu_model", "amp")},
+        **{key: record[key] for key in ("git_commit", "git_dirty", "device_name", "cpu_model", "torch_threads", "amp")},
         "torch": record["versions"]["torch"],
     }
 
@@ -495,7 +495,9 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             f"{folder} holds a finished run's record but neither its checkpoint nor its replay; resuming it to a "
             "larger budget needs both. Move the folder away to run it again from the start."
         )
-    if extended:  # a finished run resumed to a larger budget: training goes on with all of its data
+    # A run in progress resumed with another budget (e.g. a queue restarted to run straight to 100K).
+    resized = result is not None and not result.get("finished") and result.get("budget") != spec.budget
+    if extended or resized:  # a finished run resumed to a larger budget: training goes on with all of its data
         result["finished"] = False
         budgets = result.setdefault("budgets", [result["budget"]])
         if budgets[-1] != spec.budget:  # not again where an extension was killed before its first record
@@ -541,7 +543,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
             "segments": [],
         }
     result.setdefault("segments", []).append(_segment_record(model))
-    if extended:
+    if extended or resized:
         result["segments"][-1].update(budget=spec.budget, buffer_size=int(model.buffer_size))
     if env_seed is not None:
         result["segments"][-1]["env_seed"] = env_seed

@@ -236,6 +236,17 @@ def test_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert final["success_rates"][:n] == partial["success_rates"] and final["steps"][:n] == partial["steps"]
 
 
+def test_run_in_progress_resumed_with_a_larger_budget_records_it(tmp_path):
+    spec = _tiny_reach_spec(tmp_path, seed=2)
+    first = run_one(spec, max_points=1)
+    assert first["steps"] == [300] and first["budget"] == 500
+    final = run_one(dataclasses.replace(spec, budget=700))  # the queue restarted to run longer
+    assert final["steps"] == [300, 500, 700] and final["finished"]
+    assert final["budget"] == 700 and final["budgets"] == [500, 700]
+    assert final["segments"][-1]["budget"] == 700 and final["segments"][-1]["buffer_size"] == 350 + 1000
+    assert final["segments"][-1]["torch_threads"] >= 1
+
+
 def _tiny_reach_spec(tmp_path, seed: int, **fields) -> RunSpec:
     """A run of two evaluation points (300 and 500 env steps) on 50-step reach episodes, tiny sizes."""
     overrides = {"learning_starts": 100, "ae_init_updates": 3, "train_every": 5, "batch_length": 8, "batch_size": 4}
