@@ -31,7 +31,7 @@ import torch
 from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode, bmm_flop, flop_registry, register_flop_formula, sdpa_flop_count
 
-from sb3_mwm import MWM, DreamerV2
+from sb3_mwm import ALGORITHMS
 from sb3_mwm.benchmarking import command_line, environment_record
 from sb3_mwm.common.policies import AMP_DTYPES, COMPILE_MODES
 
@@ -169,7 +169,7 @@ def _sync(device: torch.device) -> None:
 
 def build(algo: str, amp: str, args):
     """A paper-size (or ``--preset``) agent with a replay of synthetic episodes, ready to train."""
-    algorithm = {"mwm": MWM, "dreamerv2": DreamerV2}[algo]
+    algorithm = ALGORITHMS[algo]
     overrides = {"amp": amp}
     if args.compile:
         overrides.update(compile=True, compile_mode=args.compile_mode)

@@ -8,7 +8,11 @@ from sb3_mwm.version import __version__
 
 register_envs()
 
+ALGORITHMS = {"mwm": MWM, "dreamerv2": DreamerV2}
+"""The algorithms by the names the CLI, the benchmarks and rl-zoo3 use."""
+
 __all__ = [
+    "ALGORITHMS",
     "DreamerV2",
     "DreamerV2Policy",
     "MWM",

@@ -244,12 +244,11 @@ class RunSpec:
 
 def algorithm_class(algo: str):
     """The class of a run's ``algo`` (``"mwm"`` or ``"dreamerv2"``); other names are an error."""
-    from sb3_mwm import MWM, DreamerV2
+    from sb3_mwm import ALGORITHMS
 
-    algorithms = {"mwm": MWM, "dreamerv2": DreamerV2}
-    if algo not in algorithms:
-        raise ValueError(f"Unknown algorithm {algo!r}; choose one of {sorted(algorithms)}")
-    return algorithms[algo]
+    if algo not in ALGORITHMS:
+        raise ValueError(f"Unknown algorithm {algo!r}; choose one of {sorted(ALGORITHMS)}")
+    return ALGORITHMS[algo]
 
 
 def check_overrides(algo: str, preset: str | None, env_id: str, overrides: dict) -> None:

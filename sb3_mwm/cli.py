@@ -21,9 +21,9 @@ class CLIError(Exception):
 
 
 def _algorithms():
-    from sb3_mwm import MWM, DreamerV2
+    from sb3_mwm import ALGORITHMS
 
-    return {"mwm": MWM, "dreamerv2": DreamerV2}
+    return ALGORITHMS
 
 
 def _make_env(env_id: str, fast_render: bool, **kwargs):

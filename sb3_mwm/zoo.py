@@ -39,10 +39,10 @@ def _zoo():
 
 def register() -> dict:
     """Add ``mwm`` and ``dreamerv2`` to rl-zoo3's ``ALGOS`` table (idempotent); returns the table."""
-    from sb3_mwm import MWM, DreamerV2  # registers the envs too
+    from sb3_mwm import ALGORITHMS  # registers the envs too
 
     algos = _zoo().ALGOS
-    algos.update({"mwm": MWM, "dreamerv2": DreamerV2})
+    algos.update(ALGORITHMS)
     return algos
 
 
