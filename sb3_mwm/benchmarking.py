@@ -496,7 +496,7 @@ def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
         )
     # A run in progress resumed with another budget (e.g. a queue restarted to run straight to 100K).
     resized = result is not None and not result.get("finished") and result.get("budget") != spec.budget
-    if extended or resized:  # a finished run resumed to a larger budget: training goes on with all of its data
+    if extended or resized:  # resumed to a larger budget: training goes on with all of the run's data
         result["finished"] = False
         budgets = result.setdefault("budgets", [result["budget"]])
         if budgets[-1] != spec.budget:  # not again where an extension was killed before its first record
