@@ -17,7 +17,9 @@ set -u
 algo=${1:?mwm or dreamerv2}; core=${2:?a CPU core}; out=${3:?output folder}
 code=${CODE:-$(cd "$(dirname "$0")/.." && pwd)}
 # BUDGET_SCALE=0.2 resumes every finished run (kept with its replay) to 100K env steps: the issue's rule when
-# the aggregate CIs overlap at 50K.
+# the aggregate CIs overlap at 50K. A finished run without its replay (or with only its record, restored by
+# benchmarks/fair_cpu_restore.sh on a new machine) stops the queue with an error: move its folder away to run
+# it again from the start.
 scale=${BUDGET_SCALE:-0.1}
 cd "$code"
 export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=1
