@@ -869,6 +869,7 @@ def clip_reference(reference: list[dict], last_steps: dict[str, int]) -> list[di
 def points_table(results: list[dict], reference: list[dict], metric: str = "success_rates") -> list[str]:
     """Markdown lines: each (task, method)'s mean over seeds at each evaluation point (the seeds' values in
     brackets), the paper's MWM and DreamerV2 at our last point, and each run's wall time and precision.
+    Runs whose record says they are not finished are counted as running and their minutes read "so far".
 
     Runs far shorter than the paper's budgets (e.g. 50K env steps on a CPU) are read here, point by
     point, rather than with the paper's last-five-points metric.
@@ -896,7 +897,9 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
     ]
     for (task, method), runs in sorted(by_key.items()):
         runs = sorted(runs, key=lambda r: r["seed"])
-        cells = [key_task(task) if task.startswith("metaworld_") else task, method, str(len(runs))]
+        running = sum(1 for r in runs if r.get("finished") is False)  # a run's record collected mid-run
+        seeds = f"{len(runs)} ({running} running)" if running else str(len(runs))
+        cells = [key_task(task) if task.startswith("metaworld_") else task, method, seeds]
         for step in shown:
             values = [r[metric][r["steps"].index(step)] for r in runs if step in r["steps"]]
             seeds = " / ".join(f"{v:{digits}}" for v in values)
@@ -909,7 +912,12 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
                 if r["task"] == task and r["method"] == paper_method and last in r["steps"]
             ]
             cells.append(f"{np.mean(values):{digits}}" if values else "—")
-        cells.append(" / ".join(f"{r.get('seconds', float('nan')) / 60:.0f}" for r in runs))
+        cells.append(
+            " / ".join(
+                f"{r.get('seconds', float('nan')) / 60:.0f}" + (" so far" if r.get("finished") is False else "")
+                for r in runs
+            )
+        )
         amps = [str(r.get("amp")) for r in runs]  # one value where the seeds agree, else per seed, as the minutes
         cells.append(amps[0] if len(set(amps)) == 1 else " / ".join(amps))
         lines.append("| " + " | ".join(cells) + " |")

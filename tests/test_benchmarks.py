@@ -122,6 +122,10 @@ def test_points_table_reads_short_runs_point_by_point():
     # Precision per seed, in the minutes' order, where the seeds differ.
     runs[0]["amp"], runs[1]["amp"], runs[0]["seconds"] = "none", "bf16", 9000.0
     assert points_table(runs, load_reference())[-1].endswith("| 150 / 90 | none / bf16 |")
+    # A run collected mid-run counts as running, its minutes so far.
+    runs[0]["finished"], runs[1]["finished"], runs[1]["seconds"] = True, False, 120.0
+    row = points_table(runs, load_reference())[-1]
+    assert row.startswith("| window-close | mwm | 2 (1 running) |") and "| 150 / 2 so far |" in row
 
 
 def test_paper_curves_are_cut_at_each_tasks_last_evaluated_step():
