@@ -21,20 +21,7 @@ import time
 import torch
 
 from sb3_mwm.benchmarking import command_line, environment_record
-from sb3_mwm.diagnostics import replay_episodes, world_model_diagnostics
-
-
-def load_run_model(folder: pathlib.Path):
-    """The MWM or DreamerV2 model of a run folder's ``checkpoint.zip``, on the CPU, without an env."""
-    from sb3_mwm.cli import CLIError, load_model
-
-    checkpoint = folder / "checkpoint.zip"
-    if not checkpoint.exists():
-        raise SystemExit(f"{folder} has no checkpoint.zip (was the run started with the benchmark runner?)")
-    try:
-        return load_model(str(checkpoint), env=None)
-    except CLIError as error:
-        raise SystemExit(str(error)) from error
+from sb3_mwm.diagnostics import load_run_model, replay_episodes, world_model_diagnostics
 
 
 def table(records: list[dict]) -> list[str]:
@@ -119,7 +106,10 @@ def main(argv=None) -> list[dict]:
     episodes = {folder.name: replay_episodes(folder / "replay", args.episodes, args.pick) for folder in folders}
     records = []
     for folder in folders:
-        model = load_run_model(folder)
+        try:
+            model = load_run_model(folder)
+        except (FileNotFoundError, ValueError) as error:
+            raise SystemExit(str(error)) from error
         for source, recorded in episodes.items():
             if args.no_cross and source != folder.name:
                 continue

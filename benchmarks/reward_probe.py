@@ -22,12 +22,11 @@ import time
 
 import numpy as np
 import torch
-from diagnose import load_run_model
 
 from sb3_mwm.benchmarking import command_line, environment_record
 from sb3_mwm.common.buffers import SequenceReplayBuffer
 from sb3_mwm.common.config import parse_overrides
-from sb3_mwm.diagnostics import replay_episodes, world_model_diagnostics
+from sb3_mwm.diagnostics import load_run_model, replay_episodes, world_model_diagnostics
 
 WORLD_MODEL_FIELDS = ("reward_scale", "reconstruction_scale", "discount_scale", "kl_scale", "kl_balance", "free_bits")
 """Config fields the probe may change: the world model's loss terms (its networks stay the checkpoint's)."""
@@ -74,7 +73,10 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     started = time.time()
     provenance = environment_record("cpu", None)
-    model = load_run_model(folder)
+    try:
+        model = load_run_model(folder)
+    except (FileNotFoundError, ValueError) as error:
+        raise SystemExit(str(error)) from error
     try:
         config = model.config.replace(**changes)
     except (TypeError, ValueError) as error:

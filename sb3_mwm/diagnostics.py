@@ -34,6 +34,22 @@ import torch
 from sb3_mwm.common.distributions import categorical_kl, symexp, symlog
 
 
+def load_run_model(folder: str | os.PathLike):
+    """The MWM or DreamerV2 model of a run folder's ``checkpoint.zip``, on the CPU, without an env.
+
+    Raises ``FileNotFoundError`` where the folder has no checkpoint and ``ValueError`` where the file is not
+    a model this library loads (the message says which)."""
+    from sb3_mwm.cli import CLIError, load_model
+
+    checkpoint = pathlib.Path(folder) / "checkpoint.zip"
+    if not checkpoint.exists():
+        raise FileNotFoundError(f"{folder} has no checkpoint.zip (was the run started with the benchmark runner?)")
+    try:
+        return load_model(str(checkpoint), env=None)
+    except CLIError as error:
+        raise ValueError(str(error)) from error
+
+
 def replay_episodes(
     folder: str | os.PathLike, count: int, pick: str = "last", env: int = 0
 ) -> list[dict[str, np.ndarray]]:

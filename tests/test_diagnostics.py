@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from sb3_mwm.common.buffers import SequenceReplayBuffer
-from sb3_mwm.diagnostics import discounted_sums, replay_episodes, world_model_diagnostics
+from sb3_mwm.diagnostics import discounted_sums, load_run_model, replay_episodes, world_model_diagnostics
 from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 from sb3_mwm.mwm.policies import MWMPolicy
@@ -88,6 +88,17 @@ def test_reward_peaks_measured_apart_from_the_common_rewards():
     assert top["reward_top"] == pytest.approx(true[90:].mean()) and top["reward_bias_top"] == pytest.approx(
         -0.75 * true[90:].mean()
     )
+
+
+def test_load_run_model_names_what_is_missing(tmp_path):
+    with pytest.raises(FileNotFoundError, match="has no checkpoint.zip"):
+        load_run_model(tmp_path)
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "checkpoint.zip", "w") as archive:  # an SB3 zip of no model of ours
+        archive.writestr("data", "{}")
+    with pytest.raises(ValueError, match="is not an MWM or DreamerV2 model"):
+        load_run_model(tmp_path)
 
 
 def test_discounted_sums():
