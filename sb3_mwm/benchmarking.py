@@ -898,8 +898,8 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
     for (task, method), runs in sorted(by_key.items()):
         runs = sorted(runs, key=lambda r: r["seed"])
         running = sum(1 for r in runs if r.get("finished") is False)  # a run's record collected mid-run
-        seeds = f"{len(runs)} ({running} running)" if running else str(len(runs))
-        cells = [key_task(task) if task.startswith("metaworld_") else task, method, seeds]
+        seed_count = f"{len(runs)} ({running} running)" if running else str(len(runs))
+        cells = [key_task(task) if task.startswith("metaworld_") else task, method, seed_count]
         for step in shown:
             values = [r[metric][r["steps"].index(step)] for r in runs if step in r["steps"]]
             seeds = " / ".join(f"{v:{digits}}" for v in values)
