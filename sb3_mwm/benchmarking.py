@@ -897,8 +897,8 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
     ]
     for (task, method), runs in sorted(by_key.items()):
         runs = sorted(runs, key=lambda r: r["seed"])
-        running = sum(1 for r in runs if r.get("finished") is False)  # a run's record collected mid-run
-        seed_count = f"{len(runs)} ({running} running)" if running else str(len(runs))
+        running = [r.get("finished") is False for r in runs]  # a run's record collected mid-run
+        seed_count = f"{len(runs)} ({sum(running)} running)" if any(running) else str(len(runs))
         cells = [key_task(task) if task.startswith("metaworld_") else task, method, seed_count]
         for step in shown:
             values = [r[metric][r["steps"].index(step)] for r in runs if step in r["steps"]]
@@ -914,8 +914,8 @@ def points_table(results: list[dict], reference: list[dict], metric: str = "succ
             cells.append(f"{np.mean(values):{digits}}" if values else "—")
         cells.append(
             " / ".join(
-                f"{r.get('seconds', float('nan')) / 60:.0f}" + (" so far" if r.get("finished") is False else "")
-                for r in runs
+                f"{r.get('seconds', float('nan')) / 60:.0f}" + (" so far" if unfinished else "")
+                for r, unfinished in zip(runs, running)
             )
         )
         amps = [str(r.get("amp")) for r in runs]  # one value where the seeds agree, else per seed, as the minutes
