@@ -278,3 +278,56 @@ def world_model_diagnostics(
             "predicted_return": float(pred_return.mean()),
         },
     }
+
+
+TRAINING_LOG_COLUMNS = ("time/total_timesteps", "time/episodes", "rollout/ep_rew_mean", "rollout/ep_len_mean")
+"""Columns of a run's ``training_log.csv`` that :func:`training_reward_stretches` reads."""
+
+
+def training_reward_stretches(rows: list[dict], every: int, window: int = 100) -> list[dict]:
+    """Reward a step of the training episodes that ended in each stretch of ``every`` policy steps.
+
+    ``rows`` are a run's training-log rows (``csv.DictReader`` of ``training_log.csv``). SB3 logs the mean
+    return and length of the last ``window`` episodes (``stats_window_size``); while no more than
+    ``window`` have ended, those means are over all of them, so mean × episodes is a running total and
+    the difference of two totals is the return (and the steps) of the episodes between them. Each entry:
+    ``end`` (policy steps), ``episodes`` ended in the stretch and their ``reward_per_step``, both ``None``
+    where no row lies within an eighth of ``every`` of either end or the episodes pass the window; and
+    ``imagined_reward``, the actor's imagined reward a step in reward units at the row nearest ``end``
+    (the logged value times the running reward magnitude it was divided by), ``None`` where not logged.
+    """
+    if every <= 0:
+        raise ValueError(f"every must be a positive number of policy steps, got {every}")
+    missing = [column for column in TRAINING_LOG_COLUMNS if not any(column in row for row in rows)]
+    if not rows or missing:
+        raise ValueError(f"the training log lacks {missing or 'every row'}; it needs {list(TRAINING_LOG_COLUMNS)}")
+    logged = {}  # policy step -> (episodes, their total return, their total steps, imagined reward a step)
+    for row in rows:
+        try:  # rows written at other moments leave these cells empty
+            step, episodes = int(float(row.get("time/total_timesteps"))), int(float(row.get("time/episodes")))
+            mean_return, mean_length = float(row.get("rollout/ep_rew_mean")), float(row.get("rollout/ep_len_mean"))
+        except (TypeError, ValueError):
+            continue
+        try:
+            imagined = float(row.get("train/imagined_reward")) * float(row.get("train/reward_magnitude"))
+        except (TypeError, ValueError):
+            imagined = None
+        logged[step] = (episodes, mean_return * episodes, mean_length * episodes, imagined)
+
+    def nearest(step: int):
+        close = [logged_step for logged_step in logged if abs(logged_step - step) <= every // 8]
+        return logged[min(close, key=lambda logged_step: abs(logged_step - step))] if close else None
+
+    start = (0, 0.0, 0.0, None)  # nothing has ended before the first step
+    stretches = []
+    for end in range(every, max(logged, default=0) + every // 8 + 1, every):
+        after = nearest(end)
+        entry = {"end": end, "episodes": None, "reward_per_step": None, "imagined_reward": None}
+        if after is not None:
+            entry["imagined_reward"] = after[3]
+            if start is not None and after[0] <= window and after[0] > start[0]:
+                entry["episodes"] = after[0] - start[0]
+                entry["reward_per_step"] = (after[1] - start[1]) / (after[2] - start[2])
+        stretches.append(entry)
+        start = after
+    return stretches

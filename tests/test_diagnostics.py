@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from sb3_mwm.common.buffers import SequenceReplayBuffer
-from sb3_mwm.diagnostics import discounted_sums, load_run_model, replay_episodes, world_model_diagnostics
+from sb3_mwm.diagnostics import (
+    discounted_sums,
+    load_run_model,
+    replay_episodes,
+    training_reward_stretches,
+    world_model_diagnostics,
+)
 from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 from sb3_mwm.mwm.policies import MWMPolicy
@@ -99,6 +105,67 @@ def test_load_run_model_names_what_is_missing(tmp_path):
         archive.writestr("data", "{}")
     with pytest.raises(ValueError, match="is not an MWM or DreamerV2 model"):
         load_run_model(tmp_path)
+
+
+def _training_log(returns: list[float], length: int = 10, window: int = 100) -> list[dict]:
+    """Rows as SB3's CSV logger writes them: one after each episode, means over the last ``window``."""
+    rows = [{"time/total_timesteps": "", "time/episodes": "", "rollout/ep_rew_mean": "", "rollout/ep_len_mean": ""}]
+    for index in range(len(returns)):
+        recent = returns[max(0, index + 1 - window) : index + 1]
+        row = {
+            "time/total_timesteps": str((index + 1) * length),
+            "time/episodes": str(index + 1),
+            "rollout/ep_rew_mean": str(sum(recent) / len(recent)),
+            "rollout/ep_len_mean": str(float(length)),
+        }
+        if index % 2:  # the actor's imagined reward, normalised by the logged magnitude
+            row.update({"train/imagined_reward": "0.5", "train/reward_magnitude": "4.0"})
+        rows.append(row)
+    return rows
+
+
+def test_training_reward_stretches_recover_each_stretchs_reward():
+    # 10-step episodes: returns 1 each for the first 4 (the first 40 steps), then 3, 5, ...
+    returns = [1.0] * 4 + [3.0] * 4 + [5.0] * 4
+    stretches = training_reward_stretches(_training_log(returns), every=40)
+    assert [entry["end"] for entry in stretches] == [40, 80, 120]
+    assert [entry["episodes"] for entry in stretches] == [4, 4, 4]
+    assert [entry["reward_per_step"] for entry in stretches] == pytest.approx([0.1, 0.3, 0.5])
+    assert [entry["imagined_reward"] for entry in stretches] == [2.0, 2.0, 2.0]
+    # Past SB3's window the logged mean is a rolling one: those stretches read None, not a wrong number.
+    late = training_reward_stretches(_training_log(returns, window=6), every=40, window=6)
+    assert [entry["reward_per_step"] for entry in late] == pytest.approx([0.1, None, None])
+    with pytest.raises(ValueError, match="rollout/ep_len_mean"):
+        training_reward_stretches([{"time/total_timesteps": "1", "time/episodes": "1", "rollout/ep_rew_mean": "1"}], 40)
+    with pytest.raises(ValueError, match="positive"):
+        training_reward_stretches(_training_log(returns), every=0)
+
+
+def test_training_rewards_script_tabulates_each_run(tmp_path, monkeypatch):
+    import csv
+    import json
+    import pathlib
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import training_rewards
+
+    rows = _training_log([1.0] * 4 + [3.0] * 4)
+    committed, own = tmp_path / "mwm_a_seed0", tmp_path / "dreamerv2_a_seed0" / "logs" / "segment0"
+    for path in (committed / "training_log.csv", own / "progress.csv"):  # a committed run and a run's own logs
+        path.parent.mkdir(parents=True)
+        with open(path, "w", newline="") as file:
+            columns = [*rows[1], "train/imagined_reward", "train/reward_magnitude"]
+            writer = csv.DictWriter(file, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows[1:])  # SB3's rows all carry the step
+    out = tmp_path / "out" / "rewards.md"
+    runs = training_rewards.main([str(committed), str(own.parents[1]), "--out", str(out), "--every", "40"])
+    assert [entry["reward_per_step"] for entry in runs["dreamerv2_a_seed0"]] == pytest.approx([0.1, 0.3])
+    assert "| mwm_a_seed0 | 0.1 / 0.3 | 2.0 / 2.0 |" in out.read_text()
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert record["command"].startswith("python benchmarks/training_rewards.py") and record["cpu_model"]
+    with pytest.raises(SystemExit, match="neither training_log.csv"):
+        training_rewards.main([str(tmp_path / "out"), "--out", str(out)])
 
 
 def test_discounted_sums():

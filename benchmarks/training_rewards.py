@@ -1,0 +1,80 @@
+"""What each run's policy collected while it trained: reward a step of its training episodes, stretch by stretch.
+
+    python benchmarks/training_rewards.py RUN [RUN ...] --out FILE.md [--every 5000]
+
+RUN is a benchmark run folder: a committed one under ``benchmarks/results/<benchmark>/runs/`` (its
+``training_log.csv``) or a run's own (its ``logs/segment*/progress.csv``, merged); no checkpoint or
+replay is needed. For each stretch of
+``--every`` policy steps: the reward a step of the training episodes that ended in it (from SB3's
+running episode means, :func:`sb3_mwm.diagnostics.training_reward_stretches`; the first stretches are the
+random prefill) and, at its end, the actor's imagined reward a step in reward units (its imagination
+starts from states spread over the whole replay, so it trails what the newest episodes collect). Where
+one method's training episodes collect less from the first stretches of training on, its lag is in what
+its policy does with the model it has. Writes FILE.md and FILE.json beside it (with the command,
+versions and commit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+
+from sb3_mwm.benchmarking import command_line, environment_record, training_log
+from sb3_mwm.diagnostics import training_reward_stretches
+
+
+def table(runs: dict[str, list[dict]]) -> list[str]:
+    """Markdown rows, one per run: reward a step collected in each stretch, then imagined at each end."""
+    ends = sorted({entry["end"] for stretches in runs.values() for entry in stretches})
+
+    def cell(stretches: list[dict], end: int, key: str) -> str:
+        value = next((entry[key] for entry in stretches if entry["end"] == end), None)
+        return "–" if value is None else f"{value:.1f}"
+
+    spans = [f"{(end - (ends[1] - ends[0] if len(ends) > 1 else end)) // 1000}-{end // 1000}K" for end in ends]
+    at = " / ".join(f"{end // 1000}K" for end in ends)
+    head = f"| run | collected a step, {' / '.join(spans)} | imagined a step at {at} |"
+    lines = [head, "|---|---|---|"]
+    for name, stretches in runs.items():
+        collected = " / ".join(cell(stretches, end, "reward_per_step") for end in ends)
+        imagined = " / ".join(cell(stretches, end, "imagined_reward") for end in ends)
+        lines.append(f"| {name} | {collected} | {imagined} |")
+    return lines
+
+
+def main(argv=None) -> dict[str, list[dict]]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", help="run folders (training_log.csv or logs/segment*/progress.csv)")
+    parser.add_argument("--out", required=True, help="markdown table to write (and .json beside it)")
+    parser.add_argument("--every", type=int, default=5000, help="policy steps a stretch")
+    args = parser.parse_args(argv)
+    provenance = environment_record("cpu", None)
+    runs = {}
+    for folder in map(pathlib.Path, args.runs):
+        log = folder / "training_log.csv"
+        if log.exists():
+            with log.open(newline="") as file:
+                rows = list(csv.DictReader(file))
+        elif any(folder.glob("logs/segment*/progress.csv")):
+            rows = training_log(folder)[1]
+        else:
+            raise SystemExit(f"{folder} has neither training_log.csv nor logs/segment*/progress.csv")
+        try:
+            runs[folder.name] = training_reward_stretches(rows, args.every)
+        except ValueError as error:
+            raise SystemExit(f"{folder}: {error}") from error
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lines = table(runs)
+    out.write_text("\n".join(lines) + "\n")
+    record = {"command": command_line("benchmarks/training_rewards.py", argv), **provenance, "runs": runs}
+    out.with_suffix(".json").write_text(json.dumps(record, indent=1))
+    print("\n".join(lines))
+    print(f"Wrote {out} and {out.with_suffix('.json')}")
+    return runs
+
+
+if __name__ == "__main__":
+    main()
