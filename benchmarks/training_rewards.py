@@ -4,14 +4,13 @@
 
 RUN is a benchmark run folder: a committed one under ``benchmarks/results/<benchmark>/runs/`` (its
 ``training_log.csv``) or a run's own (its ``logs/segment*/progress.csv``, merged); no checkpoint or
-replay is needed. For each stretch of
-``--every`` policy steps: the reward a step of the training episodes that ended in it (from SB3's
-running episode means, :func:`sb3_mwm.diagnostics.training_reward_stretches`; the first stretches are the
-random prefill) and, at its end, the actor's imagined reward a step in reward units (its imagination
-starts from states spread over the whole replay, so it trails what the newest episodes collect). Where
-one method's training episodes collect less from the first stretches of training on, its lag is in what
-its policy does with the model it has. Writes FILE.md and FILE.json beside it (with the command,
-versions and commit).
+replay is needed. For each stretch of ``--every`` policy steps: the reward a step of the training
+episodes that ended in it (from SB3's running episode means,
+:func:`sb3_mwm.diagnostics.training_reward_stretches`; the first stretches are the random prefill) and,
+at its end, the actor's imagined reward a step in reward units (its imagination starts from states
+spread over the whole replay, so it trails what the newest episodes collect). Two methods run with the
+same seed share their prefill, so their first stretches of training compare like with like. Writes
+FILE.md and FILE.json beside it (with the command, versions and commit).
 """
 
 from __future__ import annotations
