@@ -10,12 +10,15 @@ mwm-ae-small / mwm-ae-large (AE depth, Fig. 11b), mwm-no-ae-reward (Fig. 16), mw
 mwm-transfer (AE from another task's model, frozen or trained on, Fig. 15), dreamerv2, dreamerv2-vit
 (Fig. 11c). Writes per-run results, summary.csv / summary.md and one curves.png with every variant.
 
-Two variants test what a shrunk preset (``small``) changes on MWM's side only: mwm-feature-256 weights the
-world model's feature loss as if it summed over the paper's 256 AE channels (x2 at ``small``'s 128; the
-default at paper size), mwm-ae-batch-x4 trains the AE on 4x the preset's frames per update. mwm-reward-x10
-weights the world model's reward loss 10x: the fair comparison's reward probe found the ``small`` MWM's
-reward model under-predicting the rare large rewards, and this weight lifting its fit
-(benchmarks/results/fair_cpu/README.md).
+Three variants test what a shrunk preset (``small``) changes on MWM's side only: mwm-feature-256 weights
+the world model's feature loss as if it summed over the paper's 256 AE channels (x2 at ``small``'s 128;
+the default at paper size), mwm-ae-batch-x4 trains the AE on 4x the preset's frames per update, and
+mwm-ae-init-paper gives the AE the paper's 5 000 AE-only updates after the prefill, with its 2 500-update
+warm-up (``small``: 1 000 and 500; the default at paper size): the fair comparison's training logs found
+the ``small`` MWM's posterior nearly empty and its policy behind DreamerV2's in its first 5K policy steps
+of training. mwm-reward-x10 weights the world model's reward loss 10x: the fair comparison's reward probe
+found the ``small`` MWM's reward model under-predicting the rare large rewards, and this weight lifting
+its fit (benchmarks/results/fair_cpu/README.md).
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm-feature-256": ("mwm", lambda config: {"reconstruction_scale": 256 / config.ae_width}),
     "mwm-ae-batch-x4": ("mwm", lambda config: {"ae_batch_size": 4 * config.ae_batch_size}),
     "mwm-reward-x10": ("mwm", {"reward_scale": 10.0}),
+    "mwm-ae-init-paper": ("mwm", {"ae_init_updates": 5000, "ae_warmup": 2500}),
     "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),

@@ -253,6 +253,13 @@ def test_shrink_variants_follow_the_preset_they_change(monkeypatch):
     }
     assert ablations.variant_overrides("mwm-ae-batch-x4", "small", {}) == {"ae_batch_size": 512}
     assert ablations.variant_overrides("mwm-reward-x10", "small", {}) == {"reward_scale": 10.0}
+    # The paper's AE-only start: a change at small, the preset's own values at paper size.
+    from sb3_mwm.common.config import get_config
+
+    paper = get_config("metaworld")
+    initial = ablations.variant_overrides("mwm-ae-init-paper", "small", {})
+    assert initial == {"ae_init_updates": paper.ae_init_updates, "ae_warmup": paper.ae_warmup}
+    assert get_config("small").ae_init_updates < paper.ae_init_updates
     # --config wins over a variant's own change.
     assert ablations.variant_overrides("mwm-cls", "small", {"wm_input": "all"}) == {"wm_input": "all"}
     with pytest.raises(TypeError, match="Unknown MWM option"):
