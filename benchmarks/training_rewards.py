@@ -24,15 +24,16 @@ from sb3_mwm.benchmarking import command_line, environment_record, training_log
 from sb3_mwm.diagnostics import training_reward_stretches
 
 
-def table(runs: dict[str, list[dict]]) -> list[str]:
-    """Markdown rows, one per run: reward a step collected in each stretch, then imagined at each end."""
+def table(runs: dict[str, list[dict]], every: int) -> list[str]:
+    """Markdown rows, one per run: reward a step collected in each stretch of ``every`` policy steps, then
+    imagined at each end."""
     ends = sorted({entry["end"] for stretches in runs.values() for entry in stretches})
 
     def cell(stretches: list[dict], end: int, key: str) -> str:
         value = next((entry[key] for entry in stretches if entry["end"] == end), None)
         return "–" if value is None else f"{value:.1f}"
 
-    spans = [f"{(end - (ends[1] - ends[0] if len(ends) > 1 else end)) // 1000}-{end // 1000}K" for end in ends]
+    spans = [f"{(end - every) // 1000}-{end // 1000}K" for end in ends]
     at = " / ".join(f"{end // 1000}K" for end in ends)
     head = f"| run | collected a step, {' / '.join(spans)} | imagined a step at {at} |"
     lines = [head, "|---|---|---|"]
@@ -66,7 +67,7 @@ def main(argv=None) -> dict[str, list[dict]]:
             raise SystemExit(f"{folder}: {error}") from error
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    lines = table(runs)
+    lines = table(runs, args.every)
     out.write_text("\n".join(lines) + "\n")
     record = {"command": command_line("benchmarks/training_rewards.py", argv), **provenance, "runs": runs}
     out.with_suffix(".json").write_text(json.dumps(record, indent=1))

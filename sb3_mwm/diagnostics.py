@@ -299,8 +299,8 @@ def training_reward_stretches(rows: list[dict], every: int, window: int = 100) -
     if every <= 0:
         raise ValueError(f"every must be a positive number of policy steps, got {every}")
     missing = [column for column in TRAINING_LOG_COLUMNS if not any(column in row for row in rows)]
-    if not rows or missing:
-        raise ValueError(f"the training log lacks {missing or 'every row'}; it needs {list(TRAINING_LOG_COLUMNS)}")
+    if missing:  # every column is missing from an empty log
+        raise ValueError(f"the training log lacks {missing}; it needs {list(TRAINING_LOG_COLUMNS)}")
     logged = {}  # policy step -> (episodes, their total return, their total steps, imagined reward a step)
     for row in rows:
         try:  # rows written at other moments leave these cells empty
