@@ -9,8 +9,11 @@ episodes that ended in it (from SB3's running episode means,
 :func:`sb3_mwm.diagnostics.training_reward_stretches`; the first stretches are the random prefill) and,
 at its end, the actor's imagined reward a step in reward units (its imagination starts from states
 spread over the whole replay, so it trails what the newest episodes collect). Two methods run with the
-same seed share their prefill, so their first stretches of training compare like with like. Writes
-FILE.md and FILE.json beside it (with the command, versions and commit).
+same seed share their prefill, so their first stretches of training compare like with like. A second
+table gives each run's world-model loss terms over its last stretch
+(:func:`sb3_mwm.diagnostics.world_model_loss_terms`): reconstruction, reward, KL and the reward term's
+size against the reconstruction's. Writes FILE.md and FILE.json beside it (with the command, versions
+and commit).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import json
 import pathlib
 
 from sb3_mwm.benchmarking import command_line, environment_record, training_log
-from sb3_mwm.diagnostics import training_reward_stretches
+from sb3_mwm.diagnostics import training_reward_stretches, world_model_loss_terms
 
 
 def table(runs: dict[str, list[dict]], every: int) -> list[str]:
@@ -44,6 +47,23 @@ def table(runs: dict[str, list[dict]], every: int) -> list[str]:
     return lines
 
 
+def loss_table(losses: dict[str, dict]) -> list[str]:
+    """Markdown rows, one per run: its world-model loss terms over its last stretch."""
+
+    def cell(value, digits: int) -> str:
+        return "–" if value is None else f"{value:.{digits}f}"
+
+    lines = [
+        "| run | policy steps | reconstruction | reward | KL | reward / reconstruction |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, terms in losses.items():
+        span = f"{terms['start'] // 1000}-{terms['end'] // 1000}K"
+        values = [cell(terms["reconstruction"], 2), cell(terms["reward"], 3), cell(terms["kl"], 2)]
+        lines.append(f"| {name} | {span} | {' | '.join(values)} | {cell(terms['reward_share'], 4)} |")
+    return lines
+
+
 def main(argv=None) -> dict[str, list[dict]]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", help="run folders (training_log.csv or logs/segment*/progress.csv)")
@@ -51,7 +71,7 @@ def main(argv=None) -> dict[str, list[dict]]:
     parser.add_argument("--every", type=int, default=5000, help="policy steps a stretch")
     args = parser.parse_args(argv)
     provenance = environment_record("cpu", None)
-    runs = {}
+    runs, losses = {}, {}
     for folder in map(pathlib.Path, args.runs):
         log = folder / "training_log.csv"
         if log.exists():
@@ -65,11 +85,24 @@ def main(argv=None) -> dict[str, list[dict]]:
             runs[folder.name] = training_reward_stretches(rows, args.every)
         except ValueError as error:
             raise SystemExit(f"{folder}: {error}") from error
+        end = max((entry["end"] for entry in runs[folder.name]), default=args.every)
+        losses[folder.name] = {
+            "start": end - args.every,
+            "end": end,
+            **world_model_loss_terms(rows, end - args.every, end),
+        }
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     lines = table(runs, args.every)
+    lines += ["", "World-model loss terms over each run's last stretch (logged values, before their weights):", ""]
+    lines += loss_table(losses)
     out.write_text("\n".join(lines) + "\n")
-    record = {"command": command_line("benchmarks/training_rewards.py", argv), **provenance, "runs": runs}
+    record = {
+        "command": command_line("benchmarks/training_rewards.py", argv),
+        **provenance,
+        "runs": runs,
+        "losses": losses,
+    }
     out.with_suffix(".json").write_text(json.dumps(record, indent=1))
     print("\n".join(lines))
     print(f"Wrote {out} and {out.with_suffix('.json')}")

@@ -331,3 +331,36 @@ def training_reward_stretches(rows: list[dict], every: int, window: int = 100) -
         stretches.append(entry)
         start = after
     return stretches
+
+
+WORLD_MODEL_LOSS_COLUMNS = ("train/reconstruction_loss", "train/reward_loss", "train/kl_loss")
+
+
+def world_model_loss_terms(rows: list[dict], start: int, end: int) -> dict:
+    """Mean of each world-model loss term over the training-log rows logged from policy step ``start`` to
+    ``end`` (inclusive), and the reward term's size against the reconstruction term's.
+
+    ``rows`` as for :func:`training_reward_stretches`. Keys: ``reconstruction``, ``reward``, ``kl`` (the
+    logged loss values, before their weights), ``reward_share`` (reward / reconstruction: a proxy for how
+    much of the world model's gradient into its latent the reward carries, since both losses are summed
+    with weight 1 by default) and ``rows`` (how many rows were averaged); the terms are ``None`` where no
+    row in the range logs them.
+    """
+    if start > end:
+        raise ValueError(f"start must not exceed end, got {start} > {end}")
+    values = {column: [] for column in WORLD_MODEL_LOSS_COLUMNS}
+    count = 0
+    for row in rows:
+        try:
+            step = int(float(row.get("time/total_timesteps")))
+            logged = {column: float(row.get(column)) for column in WORLD_MODEL_LOSS_COLUMNS}
+        except (TypeError, ValueError):  # rows written at other moments leave these cells empty
+            continue
+        if start <= step <= end:
+            count += 1
+            for column, value in logged.items():
+                values[column].append(value)
+    means = [sum(found) / len(found) if found else None for found in values.values()]
+    reconstruction, reward, kl = means
+    share = reward / reconstruction if reward is not None and reconstruction else None
+    return {"reconstruction": reconstruction, "reward": reward, "kl": kl, "reward_share": share, "rows": count}

@@ -253,6 +253,7 @@ def test_shrink_variants_follow_the_preset_they_change(monkeypatch):
     }
     assert ablations.variant_overrides("mwm-ae-batch-x4", "small", {}) == {"ae_batch_size": 512}
     assert ablations.variant_overrides("mwm-reward-x10", "small", {}) == {"reward_scale": 10.0}
+    assert ablations.variant_overrides("mwm-reward-gaussian", "small", {}) == {"reward_dist": "gaussian"}
     # The paper's AE-only start: a change at small, the preset's own values at paper size.
     from sb3_mwm.common.config import get_config
 

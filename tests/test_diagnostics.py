@@ -14,6 +14,7 @@ from sb3_mwm.diagnostics import (
     replay_episodes,
     training_reward_stretches,
     world_model_diagnostics,
+    world_model_loss_terms,
 )
 from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
@@ -141,6 +142,25 @@ def test_training_reward_stretches_recover_each_stretchs_reward():
         training_reward_stretches(_training_log(returns), every=0)
 
 
+def test_world_model_loss_terms_average_the_logged_terms_in_range():
+    rows = [{"time/total_timesteps": "5", "train/reconstruction_loss": "", "train/reward_loss": ""}]  # a rollout row
+    for step, reconstruction, reward in ((10, 8.0, 0.4), (20, 4.0, 0.2), (30, 100.0, 9.0)):
+        row = {
+            "train/reconstruction_loss": str(reconstruction),
+            "train/reward_loss": str(reward),
+            "train/kl_loss": "1.5",
+        }
+        rows.append({"time/total_timesteps": str(step), **row})
+    terms = world_model_loss_terms(rows, 10, 20)  # the last row lies outside
+    assert terms["rows"] == 2
+    assert (terms["reconstruction"], terms["reward"], terms["kl"]) == pytest.approx((6.0, 0.3, 1.5))
+    assert terms["reward_share"] == pytest.approx(0.05)
+    empty = world_model_loss_terms(rows, 40, 50)
+    assert empty["rows"] == 0 and empty["reward"] is None and empty["reward_share"] is None
+    with pytest.raises(ValueError, match="start"):
+        world_model_loss_terms(rows, 20, 10)
+
+
 def test_training_rewards_script_tabulates_each_run(tmp_path, monkeypatch):
     import csv
     import json
@@ -154,15 +174,19 @@ def test_training_rewards_script_tabulates_each_run(tmp_path, monkeypatch):
     for path in (committed / "training_log.csv", own / "progress.csv"):  # a committed run and a run's own logs
         path.parent.mkdir(parents=True)
         with open(path, "w", newline="") as file:
-            columns = [*rows[1], "train/imagined_reward", "train/reward_magnitude"]
+            losses = {"train/reconstruction_loss": "10.0", "train/reward_loss": "0.5", "train/kl_loss": "2.0"}
+            columns = [*rows[1], "train/imagined_reward", "train/reward_magnitude", *losses]
             writer = csv.DictWriter(file, fieldnames=columns)
             writer.writeheader()
             writer.writerows(rows[1:])  # SB3's rows all carry the step
+            writer.writerow({"time/total_timesteps": "75", **losses})  # a training row in the last stretch
     out = tmp_path / "out" / "rewards.md"
     runs = training_rewards.main([str(committed), str(own.parents[1]), "--out", str(out), "--every", "40"])
     assert [entry["reward_per_step"] for entry in runs["dreamerv2_a_seed0"]] == pytest.approx([0.1, 0.3])
     assert "| mwm_a_seed0 | 0.1 / 0.3 | 2.0 / 2.0 |" in out.read_text()
+    assert "| mwm_a_seed0 | 0-0K | 10.00 | 0.500 | 2.00 | 0.0500 |" in out.read_text()
     record = json.loads(out.with_suffix(".json").read_text())
+    assert record["losses"]["dreamerv2_a_seed0"]["reward_share"] == pytest.approx(0.05)
     assert record["command"].startswith("python benchmarks/training_rewards.py") and record["cpu_model"]
     with pytest.raises(SystemExit, match="neither training_log.csv"):
         training_rewards.main([str(tmp_path / "out"), "--out", str(out)])
