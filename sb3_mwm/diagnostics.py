@@ -348,19 +348,15 @@ def world_model_loss_terms(rows: list[dict], start: int, end: int) -> dict:
     """
     if start > end:
         raise ValueError(f"start must not exceed end, got {start} > {end}")
-    values = {column: [] for column in WORLD_MODEL_LOSS_COLUMNS}
-    count = 0
+    kept = []  # (reconstruction, reward, kl) of each training row in the range
     for row in rows:
-        try:
+        try:  # rows written at other moments leave these cells empty
             step = int(float(row.get("time/total_timesteps")))
-            logged = {column: float(row.get(column)) for column in WORLD_MODEL_LOSS_COLUMNS}
-        except (TypeError, ValueError):  # rows written at other moments leave these cells empty
+            logged = tuple(float(row.get(column)) for column in WORLD_MODEL_LOSS_COLUMNS)
+        except (TypeError, ValueError):
             continue
         if start <= step <= end:
-            count += 1
-            for column, value in logged.items():
-                values[column].append(value)
-    means = [sum(found) / len(found) if found else None for found in values.values()]
-    reconstruction, reward, kl = means
-    share = reward / reconstruction if reward is not None and reconstruction else None
-    return {"reconstruction": reconstruction, "reward": reward, "kl": kl, "reward_share": share, "rows": count}
+            kept.append(logged)
+    reconstruction, reward, kl = (sum(terms) / len(kept) for terms in zip(*kept)) if kept else (None, None, None)
+    share = reward / reconstruction if kept and reconstruction else None
+    return {"reconstruction": reconstruction, "reward": reward, "kl": kl, "reward_share": share, "rows": len(kept)}
