@@ -50,7 +50,7 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm-feature-256": ("mwm", lambda config: {"reconstruction_scale": 256 / config.ae_width}),
     "mwm-ae-batch-x4": ("mwm", lambda config: {"ae_batch_size": 4 * config.ae_batch_size}),
     "mwm-reward-x10": ("mwm", {"reward_scale": 10.0}),
-    "mwm-reward-gaussian": ("mwm", {"reward_dist": "gaussian"}),  # DreamerV2's head: MSE on raw rewards
+    "mwm-reward-gaussian": ("mwm", {"reward_dist": "gaussian"}),  # DreamerV2's head: ½ squared error on raw rewards
     "mwm-ae-init-paper": ("mwm", {"ae_init_updates": 5000, "ae_warmup": 2500}),
     "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
     "mwm-transfer": ("mwm", {}),

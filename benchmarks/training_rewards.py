@@ -27,16 +27,25 @@ from sb3_mwm.benchmarking import command_line, environment_record, training_log
 from sb3_mwm.diagnostics import training_reward_stretches, world_model_loss_terms
 
 
+def number(value: float | None, digits: int) -> str:
+    """A table cell: ``value`` to ``digits`` decimals, or a dash where there is none."""
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def span(start: int, end: int) -> str:
+    """A stretch of policy steps as the tables head it, e.g. ``20-25K``."""
+    return f"{start // 1000}-{end // 1000}K"
+
+
 def table(runs: dict[str, list[dict]], every: int) -> list[str]:
     """Markdown rows, one per run: reward a step collected in each stretch of ``every`` policy steps, then
     imagined at each end."""
     ends = sorted({entry["end"] for stretches in runs.values() for entry in stretches})
 
     def cell(stretches: list[dict], end: int, key: str) -> str:
-        value = next((entry[key] for entry in stretches if entry["end"] == end), None)
-        return "–" if value is None else f"{value:.1f}"
+        return number(next((entry[key] for entry in stretches if entry["end"] == end), None), 1)
 
-    spans = [f"{(end - every) // 1000}-{end // 1000}K" for end in ends]
+    spans = [span(end - every, end) for end in ends]
     at = " / ".join(f"{end // 1000}K" for end in ends)
     head = f"| run | collected a step, {' / '.join(spans)} | imagined a step at {at} |"
     lines = [head, "|---|---|---|"]
@@ -49,18 +58,14 @@ def table(runs: dict[str, list[dict]], every: int) -> list[str]:
 
 def loss_table(losses: dict[str, dict]) -> list[str]:
     """Markdown rows, one per run: its world-model loss terms over its last stretch."""
-
-    def cell(value, digits: int) -> str:
-        return "–" if value is None else f"{value:.{digits}f}"
-
     lines = [
         "| run | policy steps | reconstruction | reward | KL | reward / reconstruction |",
         "|---|---|---|---|---|---|",
     ]
     for name, terms in losses.items():
-        span = f"{terms['start'] // 1000}-{terms['end'] // 1000}K"
-        values = [cell(terms["reconstruction"], 2), cell(terms["reward"], 3), cell(terms["kl"], 2)]
-        lines.append(f"| {name} | {span} | {' | '.join(values)} | {cell(terms['reward_share'], 4)} |")
+        values = [number(terms["reconstruction"], 2), number(terms["reward"], 3), number(terms["kl"], 2)]
+        share = number(terms["reward_share"], 4)
+        lines.append(f"| {name} | {span(terms['start'], terms['end'])} | {' | '.join(values)} | {share} |")
     return lines
 
 
