@@ -270,6 +270,16 @@ def test_kl_balancing_splits_gradients_and_free_bits_clip():
     assert kl_values.shape == kl.shape
     assert per_element.item() == pytest.approx(((kl.clamp(min=0.3)).mean()).item(), rel=1e-5)
     assert on_mean.item() == pytest.approx(max(kl.mean().item(), 0.3), rel=1e-5)
+    # Per element, a (b, t) KL above 100 counts as 100 and sends no gradient (the authors clip both ways).
+    far_post = torch.tensor([[[[50.0, -50.0]]], [[[0.0, 0.0]]]], requires_grad=True)  # (2, 1, 1, 2)
+    far_prior = torch.tensor([[[[-100.0, 100.0]]], [[[0.0, 0.0]]]], requires_grad=True)
+    huge, _ = rssm.kl_loss({"logits": far_post}, {"logits": far_prior}, 0.8, 1.0, 0.0, True)
+    assert categorical_kl(far_post, far_prior)[0, 0].item() > 150
+    assert huge.item() == pytest.approx(100.0 / 2, rel=1e-5)
+    huge.backward()
+    assert far_post.grad[0].abs().max() == 0 and far_prior.grad[0].abs().max() == 0
+    on_mean_huge, _ = rssm.kl_loss({"logits": far_post}, {"logits": far_prior}, 0.8, 1.0, 0.0, False)
+    assert on_mean_huge.item() > 75  # DreamerV2's clip of the mean has no upper bound
 
 
 def test_symlog_symexp_invert():

@@ -12,6 +12,8 @@ from sb3_mwm.common.deferred import StepwiseLinear
 from sb3_mwm.common.distributions import categorical_kl, one_hot_mode, sample_one_hot_straight_through
 from sb3_mwm.common.layers import autocast_dtype, init_dense
 
+# MWM's per-element KL clip from above (the authors' agent.py `loss`).
+KL_CLIP = 100.0
 # A model state is a dict of tensors: deter (..., deter), stoch (..., S*K) one-hot, logits (..., S, K).
 State = dict[str, torch.Tensor]
 # The RSSM's dense layers by name, as modules or as :class:`StepwiseLinear` for one loop.
@@ -191,7 +193,8 @@ class RSSM(nn.Module):
         """Balanced KL (paper eq. 14's beta term) -> (loss, mean KL value).
 
         ``balance`` of the gradient trains the prior towards sg(posterior), the rest regularises the
-        posterior towards sg(prior). Free bits clip each (b, t) value (MWM) or the mean (DreamerV2).
+        posterior towards sg(prior). Free bits clip each (b, t) value (MWM, also above at 100 as the
+        authors' ``tf.clip_by_value(kl * scale, minloss, 100)``) or the mean (DreamerV2, no upper clip).
         """
         post_logits, prior_logits = post["logits"].float(), prior["logits"].float()
         value = categorical_kl(post_logits, prior_logits)  # (B, T)
@@ -199,7 +202,7 @@ class RSSM(nn.Module):
         post_term = categorical_kl(post_logits, prior_logits.detach())
         loss = balance * prior_term + (1 - balance) * post_term
         if per_element:
-            loss = torch.clamp(scale * loss, min=free).mean()
+            loss = torch.clamp(scale * loss, min=free, max=KL_CLIP).mean()
         else:
             loss = scale * torch.clamp(loss.mean(), min=free)
         return loss, value.mean()
