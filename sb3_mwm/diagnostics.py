@@ -284,6 +284,15 @@ TRAINING_LOG_COLUMNS = ("time/total_timesteps", "time/episodes", "rollout/ep_rew
 """Columns of a run's ``training_log.csv`` that :func:`training_reward_stretches` reads."""
 
 
+def _logged(row: dict, columns: tuple[str, ...]) -> tuple[float, ...] | None:
+    """A training-log row's ``columns`` as numbers, or ``None`` where one is empty or absent (rows written
+    at other moments leave other cells empty)."""
+    try:
+        return tuple(float(row.get(column)) for column in columns)
+    except (TypeError, ValueError):
+        return None
+
+
 def training_reward_stretches(rows: list[dict], every: int, window: int = 100) -> list[dict]:
     """Reward a step of the training episodes that ended in each stretch of ``every`` policy steps.
 
@@ -303,15 +312,12 @@ def training_reward_stretches(rows: list[dict], every: int, window: int = 100) -
         raise ValueError(f"the training log lacks {missing}; it needs {list(TRAINING_LOG_COLUMNS)}")
     logged = {}  # policy step -> (episodes, their total return, their total steps, imagined reward a step)
     for row in rows:
-        try:  # rows written at other moments leave these cells empty
-            step, episodes = int(float(row.get("time/total_timesteps"))), int(float(row.get("time/episodes")))
-            mean_return, mean_length = float(row.get("rollout/ep_rew_mean")), float(row.get("rollout/ep_len_mean"))
-        except (TypeError, ValueError):
+        values = _logged(row, TRAINING_LOG_COLUMNS)
+        if values is None:
             continue
-        try:
-            imagined = float(row.get("train/imagined_reward")) * float(row.get("train/reward_magnitude"))
-        except (TypeError, ValueError):
-            imagined = None
+        step, episodes, mean_return, mean_length = int(values[0]), int(values[1]), values[2], values[3]
+        scaled = _logged(row, ("train/imagined_reward", "train/reward_magnitude"))
+        imagined = scaled[0] * scaled[1] if scaled is not None else None
         logged[step] = (episodes, mean_return * episodes, mean_length * episodes, imagined)
 
     def nearest(step: int):
@@ -350,13 +356,9 @@ def world_model_loss_terms(rows: list[dict], start: int, end: int) -> dict:
         raise ValueError(f"start must not exceed end, got {start} > {end}")
     kept = []  # (reconstruction, reward, kl) of each training row in the range
     for row in rows:
-        try:  # rows written at other moments leave these cells empty
-            step = int(float(row.get("time/total_timesteps")))
-            logged = tuple(float(row.get(column)) for column in WORLD_MODEL_LOSS_COLUMNS)
-        except (TypeError, ValueError):
-            continue
-        if start <= step <= end:
-            kept.append(logged)
+        values = _logged(row, ("time/total_timesteps", *WORLD_MODEL_LOSS_COLUMNS))
+        if values is not None and start <= int(values[0]) <= end:
+            kept.append(values[1:])
     reconstruction, reward, kl = (sum(terms) / len(kept) for terms in zip(*kept)) if kept else (None, None, None)
     share = reward / reconstruction if kept and reconstruction else None
     return {"reconstruction": reconstruction, "reward": reward, "kl": kl, "reward_share": share, "rows": len(kept)}
