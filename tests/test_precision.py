@@ -130,7 +130,7 @@ def test_bias_fused_linear_matches_autograds_linear():
     from sb3_mwm.common import layers
 
     if not layers._onednn_linear_works(torch.bfloat16):
-        pytest.skip("this torch build has no oneDNN fused linear ops")
+        pytest.skip("oneDNN has no fused bf16 linear ops on this CPU or torch build")
     torch.manual_seed(0)
     leaves = [torch.randn(3, 40, 24), torch.randn(16, 24) * 0.2, torch.randn(16)]
     grad_out = torch.randn(3, 40, 16, dtype=torch.bfloat16)
@@ -157,7 +157,7 @@ def test_fused_cpu_bf16_training_paths_match_autograds(width, monkeypatch):
     from sb3_mwm.common import layers
 
     if not layers._onednn_linear_works(torch.bfloat16):
-        pytest.skip("this torch build has no oneDNN fused linear ops")
+        pytest.skip("oneDNN has no fused bf16 linear ops on this CPU or torch build")
     torch.manual_seed(0)
     vit = layers.ViT(4 * width, 2, 4)
     x = torch.randn(6, 17, 4 * width, requires_grad=True)
@@ -203,7 +203,7 @@ def test_fused_cpu_inference_vit_matches_the_eager_blocks(amp, monkeypatch):
     from sb3_mwm.common.layers import ViT, _onednn_linear_works
 
     if not _onednn_linear_works(amp or torch.float32):
-        pytest.skip("this torch build has no oneDNN fused linear ops")
+        pytest.skip("oneDNN has no fused bf16 linear ops on this CPU or torch build")
     torch.manual_seed(0)
     vit = ViT(64, 2, 4)
     x = torch.randn(6, 17, 64)

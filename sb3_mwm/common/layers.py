@@ -280,7 +280,7 @@ _ONEDNN_LINEAR: dict[torch.dtype, bool] = {}
 
 
 def _onednn_linear_works(dtype: torch.dtype) -> bool:
-    """Whether this torch build has oneDNN's fused linear ops (``torch.ops.mkldnn``) for ``dtype``."""
+    """Whether oneDNN's fused linear ops (``torch.ops.mkldnn``) run for ``dtype`` on this CPU and torch build."""
     if dtype not in _ONEDNN_LINEAR:
         try:
             x, w, b = torch.ones(2, 4, dtype=dtype), torch.ones(3, 4, dtype=dtype), torch.zeros(3, dtype=dtype)
