@@ -363,6 +363,32 @@ def test_bf16_timing_probe_is_small_and_positive():
     assert isinstance(cpu_model(), str) and cpu_model()
 
 
+def test_cpu_model_names_the_core_behind_a_generic_name(monkeypatch):
+    """A VM's "AMD EPYC" covers Zen 1 to Zen 4: the family / model / stepping say which one a timing ran on."""
+    from sb3_mwm.common import precision
+
+    fields = {"model name": "AMD EPYC", "cpu family": "25", "model": "1", "stepping": "1"}
+    monkeypatch.setattr(precision, "_cpuinfo", fields.get)
+    assert precision.cpu_model() == "AMD EPYC (family 25 model 1 stepping 1)"
+    del fields["stepping"]  # a CPU (or /proc/cpuinfo) without the numbers keeps its bare name
+    assert precision.cpu_model() == "AMD EPYC"
+
+
+def test_cpuinfo_matches_whole_field_names(monkeypatch, tmp_path):
+    """``model`` is not ``model name``: each lookup reads only its own field."""
+    from sb3_mwm.common import precision
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\ncpu family\t: 23\nmodel\t\t: 1\nmodel name\t: AMD EPYC\nstepping\t: 2\n")
+    monkeypatch.setattr(precision, "CPUINFO", str(info))
+    assert (precision._cpuinfo("model"), precision._cpuinfo("model name"), precision._cpuinfo("flags")) == (
+        "1",
+        "AMD EPYC",
+        None,
+    )
+    assert precision.cpu_model() == "AMD EPYC (family 23 model 1 stepping 2)"
+
+
 def test_the_bf16_probe_leaves_the_global_rng_alone(fresh_bf16_check):
     """The probe runs lazily, at a model's first autocast: drawing from the global RNG there shifted every
     later draw of a seeded run by whether the probe had run before in the process."""

@@ -28,22 +28,35 @@ EMULATED_BF16_SLOWDOWN = 40
 NATIVE_BF16_MAX_RATIO = 8.0
 PROBE_TRIES = 3
 AMP_CHOICES = ("none", "bf16", "fp16", "auto")
+CPUINFO = "/proc/cpuinfo"
 
 
 def _cpuinfo(field: str) -> str | None:
     """The first ``field : value`` of /proc/cpuinfo, or ``None`` where it is not readable (not Linux)."""
     try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(field):
-                return line.split(":", 1)[1].strip()
+        for line in pathlib.Path(CPUINFO).read_text().splitlines():
+            key, sep, value = line.partition(":")
+            if sep and key.strip() == field:
+                return value.strip()
     except OSError:
         return None
     return None
 
 
 def cpu_model() -> str:
-    """The CPU's model name (e.g. ``"Intel(R) Xeon(R) Processor"``), or the platform's word for it."""
-    return _cpuinfo("model name") or platform.processor() or platform.machine() or "unknown CPU"
+    """The CPU's model name with its x86 family, model and stepping, or the platform's word for it.
+
+    A virtual machine's name is often only the vendor's line (``"AMD EPYC"`` for Zen 1 to Zen 4), so the
+    numbers say which core a timing ran on: ``"AMD EPYC (family 25 model 1 stepping 1)"`` is a Zen 3.
+    """
+    name = _cpuinfo("model name") or platform.processor() or platform.machine() or "unknown CPU"
+    numbers = [
+        (label, _cpuinfo(field))
+        for label, field in (("family", "cpu family"), ("model", "model"), ("stepping", "stepping"))
+    ]
+    if all(value for _, value in numbers):
+        name += " (" + " ".join(f"{label} {value}" for label, value in numbers) + ")"
+    return name
 
 
 def cpu_bf16_flags() -> list[str] | None:
