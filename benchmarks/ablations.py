@@ -27,6 +27,7 @@ import argparse
 from collections.abc import Callable
 
 from sb3_mwm.benchmarking import (
+    RunLocked,
     add_metaworld_arguments,
     add_run_arguments,
     command_line,
@@ -99,7 +100,10 @@ def main(argv=None) -> None:
         except (TypeError, ValueError) as error:
             raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs: variants {args.variants} x tasks {args.tasks} x seeds {args.seeds}")
-    results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
+    try:
+        results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
+    except RunLocked as error:  # another process runs one of them: nothing of it was touched
+        raise SystemExit(str(error)) from error
     print(summarize([r for r in results if r], args.out))
 
 

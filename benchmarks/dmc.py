@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_mwm.benchmarking import RunSpec, add_run_arguments, check_overrides, run_all, summarize
+from sb3_mwm.benchmarking import RunLocked, RunSpec, add_run_arguments, check_overrides, run_all, summarize
 from sb3_mwm.common.config import parse_overrides
 from sb3_mwm.envs import DMC_TASKS
 
@@ -50,7 +50,10 @@ def main(argv=None) -> None:
         for task in args.tasks
         for seed in args.seeds
     ]
-    results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
+    try:
+        results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
+    except RunLocked as error:  # another process runs one of them: nothing of it was touched
+        raise SystemExit(str(error)) from error
     print(summarize([r for r in results if r], args.out, metric="returns", reference=[]))
 
 

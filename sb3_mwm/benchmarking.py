@@ -8,6 +8,7 @@ last checkpoint and a finished one is skipped.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import importlib.metadata
@@ -15,6 +16,7 @@ import itertools
 import json
 import os
 import pathlib
+import platform
 import shutil
 import subprocess
 import time
@@ -449,25 +451,64 @@ def _segment_record(model) -> dict:
     }
 
 
+class RunLocked(RuntimeError):
+    """Another process is running this run (its folder's ``run.lock`` is held)."""
+
+
+@contextlib.contextmanager
+def run_lock(folder: pathlib.Path):
+    """Hold ``folder/run.lock`` for one process at a time, or raise :class:`RunLocked` at once.
+
+    Two processes on one run folder (two queues, or a queue and a resume by hand) would both write its
+    checkpoint, replay and record. The lock is the kernel's (``flock``): it goes with the process that held
+    it, however that process ends, so a killed run never leaves its folder locked. Without ``fcntl`` (not
+    POSIX) nothing is locked.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "run.lock", "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise RunLocked(f"{folder} is being run by {holder}: one process per run folder") from None
+        handle.truncate(0)
+        handle.write(f"pid {os.getpid()} on {platform.node()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def run_one(spec: RunSpec, max_points: int | None = None) -> dict:
     """Train and evaluate one run, resuming from its checkpoint; returns its result record.
 
     A run that finished with ``keep_replay`` goes on to a larger ``budget`` (its replay grown to hold it).
+    One process at a time runs a folder: another raises :class:`RunLocked` before touching it.
 
     ``max_points`` stops after that many new evaluation points (for tests of resumption).
     """
+    if spec.eval_protocol not in EVAL_PROTOCOLS:
+        raise ValueError(f"eval_protocol must be one of {sorted(EVAL_PROTOCOLS)}, got {spec.eval_protocol!r}")
+    with run_lock(spec.folder):
+        return _run_one(spec, max_points)
+
+
+def _run_one(spec: RunSpec, max_points: int | None) -> dict:
     import gymnasium as gym
     import torch
 
     import sb3_mwm  # noqa: F401  (registers the envs)
 
-    if spec.eval_protocol not in EVAL_PROTOCOLS:
-        raise ValueError(f"eval_protocol must be one of {sorted(EVAL_PROTOCOLS)}, got {spec.eval_protocol!r}")
-
     if spec.threads:
         torch.set_num_threads(spec.threads)
     folder = spec.folder
-    folder.mkdir(parents=True, exist_ok=True)
     result = read_result(spec)
     recorded = set(result.get("steps", [])) if result is not None else set()
     done = result is not None and all(point * spec.action_repeat in recorded for point in spec.eval_points())
@@ -707,8 +748,13 @@ def run_all(
     poll_seconds: float = 30.0,
     print_fn=print,
 ) -> list[dict]:
-    """Run every spec (skipping finished ones) with N local worker processes or as Ray tasks."""
+    """Run every spec (skipping finished ones) with N local worker processes or as Ray tasks.
+
+    A run another process holds (:class:`RunLocked`) is skipped and the others go on; then the skipped
+    ones are raised as one :class:`RunLocked`.
+    """
     pending = [s for s in specs if not (read_result(s) or {}).get("finished")]
+    locked = []
     done = {s.name for s in specs} - {s.name for s in pending}
     started, start_steps = time.time(), sum(_policy_steps(specs, done).values())
     if launcher == "local":
@@ -720,7 +766,11 @@ def run_all(
             while futures:
                 finished = [name for name, future in futures.items() if future.ready()]
                 for name in finished:
-                    futures.pop(name).get()  # re-raise a worker's error here
+                    try:
+                        futures.pop(name).get()  # re-raise a worker's error here
+                    except RunLocked as error:
+                        locked.append(str(error))
+                        continue
                     done.add(name)
                 running = set(list(futures)[:workers])
                 print_fn(_status(specs, done, running, started, start_steps))
@@ -737,11 +787,18 @@ def run_all(
         while futures:
             ready, _ = ray.wait(list(futures), timeout=poll_seconds)
             for ref in ready:
-                ray.get(ref)
-                done.add(futures.pop(ref))
+                name = futures.pop(ref)
+                try:
+                    ray.get(ref)
+                except RunLocked as error:  # Ray's task error is also an instance of the task's own
+                    locked.append(str(error))
+                    continue
+                done.add(name)
             print_fn(_status(specs, done, set(futures.values()), started, start_steps))
     else:
         raise ValueError(f"launcher must be 'local' or 'ray', got {launcher!r}")
+    if locked:
+        raise RunLocked(f"{len(locked)} run(s) skipped, the others ran: " + "; ".join(locked))
     return [read_result(spec) for spec in specs]
 
 

@@ -308,6 +308,38 @@ def test_run_one_stops_and_continues(tmp_path, keep_replay):
     assert run_one(longer) == extended  # finished at the larger budget: nothing more to do
 
 
+def _hold_lock(folder: pathlib.Path) -> subprocess.Popen:
+    """Another process holding ``folder``'s run lock, as a second queue running that run would."""
+    code = (
+        "import sys, time, pathlib; from sb3_mwm.benchmarking import run_lock\n"
+        "with run_lock(pathlib.Path(sys.argv[1])):\n    print('held', flush=True); time.sleep(600)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def test_a_run_held_by_another_process_is_refused_untouched_and_the_others_go_on(tmp_path):
+    from sb3_mwm.benchmarking import RunLocked, run_all
+
+    held, free = _tiny_reach_spec(tmp_path, seed=0), _tiny_reach_spec(tmp_path, seed=1, budget=300)
+    holder = _hold_lock(held.folder)
+    try:
+        with pytest.raises(RunLocked, match=f"being run by pid {holder.pid} "):
+            run_one(held)
+        assert sorted(p.name for p in held.folder.iterdir()) == ["run.lock"]  # no record, model or replay
+        # A launcher skips it, runs the rest, then names what it skipped.
+        with pytest.raises(RunLocked, match=r"1 run\(s\) skipped, the others ran: .*seed0"):
+            run_all([held, free], poll_seconds=0.1, print_fn=lambda _: None)
+        assert json.loads((free.folder / "result.json").read_text())["finished"]
+        assert not (held.folder / "result.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    # The kernel drops a killed holder's lock: nothing is left to clear by hand.
+    assert run_one(dataclasses.replace(held, budget=300))["finished"]
+
+
 def test_diagnose_reads_each_model_on_each_runs_episodes(tmp_path, monkeypatch):
     # benchmarks/diagnose.py on two finished tiny runs that kept their replays: 2 models x 2 runs' episodes.
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
@@ -1044,3 +1076,49 @@ def test_fair_restore_copies_only_finished_records(tmp_path):
     (copied / "result.json").write_text("{}")  # a record already there is never replaced
     subprocess.run(["bash", str(script), str(out)], env=env, check=True, capture_output=True, timeout=60)
     assert (copied / "result.json").read_text() == "{}"
+
+
+FAKE_RUNNER = """
+import json, pathlib, sys, time
+args = sys.argv[1:]
+value = lambda flag: args[args.index(flag) + 1]
+name = f"{value('--algo')}_metaworld_{value('--tasks').replace('-', '_')}_seed{value('--seeds')}"
+folder = pathlib.Path(value("--out")) / "runs" / name
+record = folder / "result.json"
+if record.exists() and json.loads(record.read_text()).get("finished"):
+    sys.exit(0)  # as the runner: a finished run returns at once
+with open(pathlib.Path(value("--out")) / "ran.log", "a") as log:
+    log.write(f"{time.time():.3f} start {name}\\n")
+time.sleep(0.3)
+record.write_text(json.dumps({"finished": True}))
+"""
+
+
+def test_two_fair_queues_over_both_methods_share_the_runs(tmp_path):
+    # benchmarks/fair_cpu.sh `both` on two queues at once, with a stand-in runner: every run runs exactly
+    # once, the one already started first, and a finished one not again.
+    if shutil.which("flock") is None or shutil.which("taskset") is None:
+        pytest.skip("needs util-linux's flock and taskset")
+    code, out = tmp_path / "code", tmp_path / "out"
+    (code / "benchmarks").mkdir(parents=True)
+    (code / "benchmarks" / "metaworld50.py").write_text(FAKE_RUNNER)
+    started = out / "runs" / "dreamerv2_metaworld_window_open_seed2"  # in progress: a checkpoint, not finished
+    started.mkdir(parents=True)
+    (started / "checkpoint.zip").write_bytes(b"")
+    (started / "result.json").write_text(json.dumps({"finished": False}, indent=1))
+    finished = out / "runs" / "mwm_metaworld_plate_slide_back_seed0"
+    finished.mkdir(parents=True)
+    (finished / "result.json").write_text(json.dumps({"finished": True}))
+    script, env = ROOT / "benchmarks" / "fair_cpu.sh", {**os.environ, "CODE": str(code)}
+    first = subprocess.Popen(["bash", str(script), "both", "0", str(out)], env=env, stdout=subprocess.PIPE, text=True)
+    second = subprocess.Popen(["bash", str(script), "both", "0", str(out)], env=env, stdout=subprocess.PIPE, text=True)
+    logs = [queue.communicate(timeout=120)[0] for queue in (first, second)]
+    assert first.returncode == second.returncode == 0, logs
+    ran = [line.split()[2] for line in sorted((out / "ran.log").read_text().splitlines())]
+    tasks = ["plate_slide_back", "button_press_wall", "plate_slide_side", "window_open", "window_close"]
+    expected = {f"{a}_metaworld_{t}_seed{s}" for a in ("mwm", "dreamerv2") for t in tasks for s in (0, 1, 2)}
+    assert sorted(ran) == sorted(expected - {finished.name}) and len(set(ran)) == len(ran) == 29
+    assert ran[0] == started.name
+    assert "another queue holds it" in "".join(logs)
+    bad = subprocess.run(["bash", str(script), "dv2", "0", str(out)], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "mwm, dreamerv2 or both" in bad.stderr
