@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import ctypes
 import dataclasses
 import importlib.metadata
 import itertools
@@ -19,6 +20,7 @@ import pathlib
 import platform
 import shutil
 import subprocess
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Iterable
@@ -706,8 +708,29 @@ def _recover_checkpoint(folder: pathlib.Path) -> str | None:
 
 
 # --- launchers ---
+def _die_with_parent() -> None:
+    """Linux: have the kernel SIGTERM this worker when the launcher that started it dies.
+
+    A launcher killed by a signal (a queue stopped by hand, a session's end) runs no clean-up, and its pool
+    workers would train on, orphaned, beside the next queue that resumes the same run.
+    """
+    import multiprocessing
+    import signal
+
+    parent = multiprocessing.parent_process()
+    if parent is None or not sys.platform.startswith("linux"):  # Ray's workers, other systems
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent.pid:  # it died before that line: nothing would signal this worker now
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def _run_in_worker(spec: RunSpec) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
+    _die_with_parent()
     return run_one(spec)
 
 

@@ -340,6 +340,46 @@ def test_a_run_held_by_another_process_is_refused_untouched_and_the_others_go_on
     assert run_one(dataclasses.replace(held, budget=300))["finished"]
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_killed_launcher_takes_its_workers_with_it(tmp_path):
+    # A queue stopped with `kill` (no clean-up runs): its pool worker must not train on, orphaned, beside the
+    # next queue resuming the same run. The worker writes its pid into the run's lock once it runs the run.
+    spec = _tiny_reach_spec(tmp_path, seed=0, budget=100_000)
+    code = (
+        "import pickle, sys; from sb3_mwm.benchmarking import run_all\n"
+        "run_all([pickle.loads(bytes.fromhex(sys.argv[1]))], poll_seconds=0.2, print_fn=lambda _: None)"
+    )
+    import pickle
+
+    launcher = subprocess.Popen([sys.executable, "-c", code, pickle.dumps(spec).hex()], cwd=ROOT)
+    lock, worker = spec.folder / "run.lock", None
+    try:
+        deadline = time.time() + 120
+        while worker is None and time.time() < deadline and launcher.poll() is None:
+            text = lock.read_text() if lock.exists() else ""
+            worker = int(text.split()[1]) if text.startswith("pid ") else None
+            time.sleep(0.2)
+        assert worker is not None and worker != launcher.pid, "the worker never took the run"
+        launcher.send_signal(signal.SIGTERM)
+        launcher.wait(timeout=30)
+        deadline = time.time() + 30
+        while time.time() < deadline and os.path.exists(f"/proc/{worker}") and _alive(worker):
+            time.sleep(0.2)
+        assert not _alive(worker), "the worker outlived its launcher"
+    finally:
+        launcher.kill()
+        if worker is not None and _alive(worker):
+            os.kill(worker, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, dead but not yet reaped by its new parent, counts as gone)."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def test_diagnose_reads_each_model_on_each_runs_episodes(tmp_path, monkeypatch):
     # benchmarks/diagnose.py on two finished tiny runs that kept their replays: 2 models x 2 runs' episodes.
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
