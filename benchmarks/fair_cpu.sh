@@ -14,6 +14,10 @@
 # (task, seed), MWM and DreamerV2 of one pair next to each other:
 #   nohup bash benchmarks/fair_cpu.sh both 0 /work/runs/fair > fair_0.log 2>&1 &
 #   sleep 5; nohup bash benchmarks/fair_cpu.sh both 1 /work/runs/fair > fair_1.log 2>&1 &
+# or, where the machine may be replaced between sessions (an unfinished run is lost with it), one queue on
+# both cores with two torch threads (THREADS=2), which finishes each run in ~0.6 of the time at ~0.8 of
+# the two queues' throughput, so a run started early in a session ends inside it:
+#   THREADS=2 nohup bash benchmarks/fair_cpu.sh both 0-1 /work/runs/fair > fair_01.log 2>&1 &
 # then
 #   python benchmarks/metaworld50.py --summary-only --out /work/runs/fair   # summary.md, aggregate.md, plots
 #
@@ -21,7 +25,11 @@
 # benchmarks/results/fair_cpu/runs/ and run --summary-only there. CODE (default: this checkout) is imported
 # through PYTHONPATH: point it at a git worktree of one commit so a long queue never picks up edits.
 set -u
-algo=${1:?mwm, dreamerv2 or both}; core=${2:?a CPU core}; out=${3:?output folder}
+algo=${1:?mwm, dreamerv2 or both}; core=${2:?a CPU core or cores (taskset -c)}; out=${3:?output folder}
+threads=${THREADS:-1}
+case "$threads" in
+  '' | *[!0-9]* | 0) echo "fair_cpu.sh: THREADS is a number of torch threads (1 or more), got '$threads'" >&2; exit 2 ;;
+esac
 case "$algo" in
   mwm | dreamerv2) algos=("$algo") ;;
   both) algos=(mwm dreamerv2) ;;
@@ -34,7 +42,7 @@ code=${CODE:-$(cd "$(dirname "$0")/.." && pwd)}
 # it again from the start.
 scale=${BUDGET_SCALE:-0.1}
 cd "$code"
-export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=1
+export PYTHONPATH="$code" MUJOCO_GL=egl OMP_NUM_THREADS=$threads
 # Seed by seed across the four separating tasks (one seed of each gives the first stratified aggregate),
 # then window-close; each run resumes from its checkpoint where it has one.
 run() {  # algo, task, seed
@@ -42,7 +50,7 @@ run() {  # algo, task, seed
   mkdir -p "$out/runs/$name"
   flock -n -E 75 "$out/runs/$name/queue.lock" taskset -c "$core" python benchmarks/metaworld50.py --algo "$1" \
     --preset small --tasks "$2" --seeds "$3" \
-    --budget-scale "$scale" --eval-every 10000 --fast-render --threads 1 --workers 1 --checkpoint-every 1 \
+    --budget-scale "$scale" --eval-every 10000 --fast-render --threads "$threads" --workers 1 --checkpoint-every 1 \
     --checkpoint-minutes 4 --keep-replay \
     --poll 300 --out "$out"
   rc=$?

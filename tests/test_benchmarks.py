@@ -1119,7 +1119,7 @@ def test_fair_restore_copies_only_finished_records(tmp_path):
 
 
 FAKE_RUNNER = """
-import json, pathlib, sys, time
+import json, os, pathlib, sys, time
 args = sys.argv[1:]
 value = lambda flag: args[args.index(flag) + 1]
 name = f"{value('--algo')}_metaworld_{value('--tasks').replace('-', '_')}_seed{value('--seeds')}"
@@ -1128,7 +1128,7 @@ record = folder / "result.json"
 if record.exists() and json.loads(record.read_text()).get("finished"):
     sys.exit(0)  # as the runner: a finished run returns at once
 with open(pathlib.Path(value("--out")) / "ran.log", "a") as log:
-    log.write(f"{time.time():.3f} start {name}\\n")
+    log.write(f"{time.time():.3f} start {name} {value('--threads')} {os.environ['OMP_NUM_THREADS']}\\n")
 time.sleep(0.3)
 record.write_text(json.dumps({"finished": True}))
 """
@@ -1160,5 +1160,31 @@ def test_two_fair_queues_over_both_methods_share_the_runs(tmp_path):
     assert sorted(ran) == sorted(expected - {finished.name}) and len(set(ran)) == len(ran) == 29
     assert ran[0] == started.name
     assert "another queue holds it" in "".join(logs)
+    assert {tuple(line.split()[3:]) for line in (out / "ran.log").read_text().splitlines()} == {("1", "1")}
     bad = subprocess.run(["bash", str(script), "dv2", "0", str(out)], env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "mwm, dreamerv2 or both" in bad.stderr
+
+
+def test_one_fair_queue_on_two_threads_passes_them_to_every_run(tmp_path):
+    # THREADS=2: one queue over both cores, each run with two torch threads (and OpenMP's count to match).
+    if shutil.which("flock") is None or shutil.which("taskset") is None:
+        pytest.skip("needs util-linux's flock and taskset")
+    code, out = tmp_path / "code", tmp_path / "out"
+    (code / "benchmarks").mkdir(parents=True)
+    (code / "benchmarks" / "metaworld50.py").write_text(FAKE_RUNNER)
+    for task in ("plate_slide_back", "button_press_wall", "plate_slide_side", "window_open", "window_close"):
+        for seed in (0, 1):  # seeds 0 and 1 finished: the ten runs of seed 2 left
+            for algo in ("mwm", "dreamerv2"):
+                folder = out / "runs" / f"{algo}_metaworld_{task}_seed{seed}"
+                folder.mkdir(parents=True)
+                (folder / "result.json").write_text(json.dumps({"finished": True}))
+    script = ROOT / "benchmarks" / "fair_cpu.sh"
+    env = {**os.environ, "CODE": str(code), "THREADS": "2"}
+    done = subprocess.run(["bash", str(script), "both", "0", str(out)], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    ran = [line.split() for line in (out / "ran.log").read_text().splitlines()]
+    assert len(ran) == 10 and {tuple(line[3:]) for line in ran} == {("2", "2")}
+    for threads in ("0", "two", "-1"):
+        command, bad_env = ["bash", str(script), "both", "0", str(out)], {**env, "THREADS": threads}
+        bad = subprocess.run(command, env=bad_env, capture_output=True, text=True)
+        assert bad.returncode == 2 and "THREADS is a number of torch threads" in bad.stderr
