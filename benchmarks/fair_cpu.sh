@@ -14,9 +14,10 @@
 # (task, seed), MWM and DreamerV2 of one pair next to each other:
 #   nohup bash benchmarks/fair_cpu.sh both 0 /work/runs/fair > fair_0.log 2>&1 &
 #   sleep 5; nohup bash benchmarks/fair_cpu.sh both 1 /work/runs/fair > fair_1.log 2>&1 &
-# or, where the machine may be replaced between sessions (an unfinished run is lost with it), one queue on
-# both cores with two torch threads (THREADS=2), which finishes each run in ~0.6 of the time at ~0.8 of
-# the two queues' throughput, so a run started early in a session ends inside it:
+# or one queue on both cores with two torch threads (THREADS=2): each run takes ~0.74 of the time (the
+# `small` MWM on a 2-core Zen 3, 2026-12-22: ~0.62 s a policy step against ~0.84 with a second run on the
+# other core) for ~0.68 of the two queues' throughput, so a run spans fewer session ends, where a machine
+# replaced between sessions takes an unfinished run with it:
 #   THREADS=2 nohup bash benchmarks/fair_cpu.sh both 0-1 /work/runs/fair > fair_01.log 2>&1 &
 # then
 #   python benchmarks/metaworld50.py --summary-only --out /work/runs/fair   # summary.md, aggregate.md, plots
