@@ -1134,14 +1134,20 @@ record.write_text(json.dumps({"finished": True}))
 """
 
 
-def test_two_fair_queues_over_both_methods_share_the_runs(tmp_path):
-    # benchmarks/fair_cpu.sh `both` on two queues at once, with a stand-in runner: every run runs exactly
-    # once, the one already started first, and a finished one not again.
+def _fake_fair_runner(tmp_path):
+    """A code folder whose benchmarks/metaworld50.py is FAKE_RUNNER, and an output folder, for fair_cpu.sh."""
     if shutil.which("flock") is None or shutil.which("taskset") is None:
         pytest.skip("needs util-linux's flock and taskset")
     code, out = tmp_path / "code", tmp_path / "out"
     (code / "benchmarks").mkdir(parents=True)
     (code / "benchmarks" / "metaworld50.py").write_text(FAKE_RUNNER)
+    return code, out
+
+
+def test_two_fair_queues_over_both_methods_share_the_runs(tmp_path):
+    # benchmarks/fair_cpu.sh `both` on two queues at once, with a stand-in runner: every run runs exactly
+    # once, the one already started first, and a finished one not again.
+    code, out = _fake_fair_runner(tmp_path)
     started = out / "runs" / "dreamerv2_metaworld_window_open_seed2"  # in progress: a checkpoint, not finished
     started.mkdir(parents=True)
     (started / "checkpoint.zip").write_bytes(b"")
@@ -1167,11 +1173,7 @@ def test_two_fair_queues_over_both_methods_share_the_runs(tmp_path):
 
 def test_one_fair_queue_on_two_threads_passes_them_to_every_run(tmp_path):
     # THREADS=2: one queue over both cores, each run with two torch threads (and OpenMP's count to match).
-    if shutil.which("flock") is None or shutil.which("taskset") is None:
-        pytest.skip("needs util-linux's flock and taskset")
-    code, out = tmp_path / "code", tmp_path / "out"
-    (code / "benchmarks").mkdir(parents=True)
-    (code / "benchmarks" / "metaworld50.py").write_text(FAKE_RUNNER)
+    code, out = _fake_fair_runner(tmp_path)
     for task in ("plate_slide_back", "button_press_wall", "plate_slide_side", "window_open", "window_close"):
         for seed in (0, 1):  # seeds 0 and 1 finished: the ten runs of seed 2 left
             for algo in ("mwm", "dreamerv2"):
