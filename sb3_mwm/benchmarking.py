@@ -611,34 +611,37 @@ def _run_one(spec: RunSpec, max_points: int | None) -> dict:
             {"policy_steps": model.num_timesteps, "total": spec.eval_points()[-1], "seconds": result["seconds"]},
         )
 
-    for point in spec.eval_points():
-        if point * spec.action_repeat in result["steps"]:
-            continue
-        if model.num_timesteps < point:
-            _learn_until(model, point, spec, after_checkpoint=write_progress)
-        index = len(result["steps"])
-        seeds = eval_episode_seeds(spec.seed, index, spec.eval_episodes)
-        success, episode_return = _evaluate(model, eval_env, seeds, spec.eval_protocol)
-        # The env was used for evaluation: training goes on from a reset with a seed of this run's own.
-        next_seed = train_env_seed(spec.seed, index)
-        model.env.seed(next_seed)
-        model._last_obs = None
-        result["evaluation"]["episode_seeds"].append(seeds)
-        result["train_env_seeds"].append(next_seed)
-        result["steps"].append(int(model.num_timesteps * spec.action_repeat))
-        result["success_rates"].append(success)
-        result["returns"].append(episode_return)
-        new_points += 1
-        last = point == spec.eval_points()[-1]
-        if last or len(result["steps"]) % spec.checkpoint_every == 0 or (max_points and new_points >= max_points):
-            _checkpoint(model, folder)
-        result["finished"] = last
-        write_progress()
-        if max_points and new_points >= max_points and not last:
-            break
-    if result["finished"] and not spec.keep_replay:
-        shutil.rmtree(replay, ignore_errors=True)  # the final model stays; the replay is large
-    env.close()
+    try:
+        for point in spec.eval_points():
+            if point * spec.action_repeat in result["steps"]:
+                continue
+            if model.num_timesteps < point:
+                _learn_until(model, point, spec, after_checkpoint=write_progress)
+            index = len(result["steps"])
+            seeds = eval_episode_seeds(spec.seed, index, spec.eval_episodes)
+            success, episode_return = _evaluate(model, eval_env, seeds, spec.eval_protocol)
+            # The env was used for evaluation: training goes on from a reset with a seed of this run's own.
+            next_seed = train_env_seed(spec.seed, index)
+            model.env.seed(next_seed)
+            model._last_obs = None
+            result["evaluation"]["episode_seeds"].append(seeds)
+            result["train_env_seeds"].append(next_seed)
+            result["steps"].append(int(model.num_timesteps * spec.action_repeat))
+            result["success_rates"].append(success)
+            result["returns"].append(episode_return)
+            new_points += 1
+            last = point == spec.eval_points()[-1]
+            if last or len(result["steps"]) % spec.checkpoint_every == 0 or (max_points and new_points >= max_points):
+                _checkpoint(model, folder)
+            result["finished"] = last
+            write_progress()
+            if max_points and new_points >= max_points and not last:
+                break
+        if result["finished"] and not spec.keep_replay:
+            shutil.rmtree(replay, ignore_errors=True)  # the final model stays; the replay is large
+    finally:
+        model.logger.close()  # the segment's progress.csv, flushed and closed, on an error too
+        env.close()
     return result
 
 

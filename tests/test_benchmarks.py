@@ -249,6 +249,22 @@ def test_run_in_progress_resumed_with_a_larger_budget_records_it(tmp_path):
     assert final["budget"] == 700 and final["budgets"] == [500, 700]
     assert final["segments"][-1]["budget"] == 700 and final["segments"][-1]["buffer_size"] == 350 + 1000
     assert final["segments"][-1]["torch_threads"] >= 1
+    assert _open_files_under(spec.folder) == []  # each segment's progress.csv closed with its run
+
+
+def _open_files_under(folder) -> list[str]:
+    """Files under ``folder`` this process holds open (Linux's /proc; skips the test elsewhere)."""
+    fds = pathlib.Path("/proc/self/fd")
+    if not fds.is_dir():
+        pytest.skip("needs /proc/self/fd")
+    root = str(pathlib.Path(folder).resolve())
+    targets = []
+    for fd in fds.iterdir():
+        try:
+            targets.append(os.readlink(fd))
+        except OSError:  # closed while listing (the listing's own descriptor)
+            continue
+    return sorted(t for t in targets if t.startswith(root + os.sep))
 
 
 def _tiny_reach_spec(tmp_path, seed: int, **fields) -> RunSpec:
