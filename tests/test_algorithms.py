@@ -136,6 +136,19 @@ def test_learn_with_two_envs_callbacks_logger_and_tensorboard(algo, tmp_path):
     assert batch.observation.dtype == np.uint8 and batch.is_first[:, 0].all()
 
 
+def test_update_times_logged_as_the_mean_since_the_last_dump(tmp_path):
+    model = fast_model()
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    for ms in (10.0, 20.0, 60.0):  # three one-iteration train() calls between two dumps
+        model._record({}, {"model": ms}, 1)
+    model.logger.dump(1)
+    model._record({}, {"model": 50.0}, 2)  # a call of two iterations: 25 ms each
+    model.logger.dump(2)
+    rows = (tmp_path / "progress.csv").read_text().splitlines()
+    column = rows[0].split(",").index("train/time_model_ms")
+    assert [float(row.split(",")[column]) for row in rows[1:]] == [30.0, 25.0]
+
+
 @algos
 def test_callback_returning_false_stops_training(algo):
     model = fast_model(algo)

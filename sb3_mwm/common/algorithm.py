@@ -441,8 +441,10 @@ class DreamerAlgorithm(OffPolicyAlgorithm):
             means = torch.stack([torch.stack(collected[k]).float().mean() for k in keys]).cpu().tolist()  # one sync
             for key, value in zip(keys, means):
                 self.logger.record(f"train/{key}", value)
+        # Update times per iteration, averaged over every train() call since the last dump (a call is
+        # one iteration when train_every > 0, so the last call alone would be a one-iteration sample).
         for name, total in timings.items():
-            self.logger.record(f"train/time_{name}_ms", total / max(iterations, 1))
+            self.logger.record_mean(f"train/time_{name}_ms", total / max(iterations, 1))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False, sample_posterior=None):
