@@ -18,7 +18,10 @@ warm-up (``small``: 1 000 and 500; the default at paper size): the fair comparis
 the ``small`` MWM's posterior nearly empty and its policy behind DreamerV2's in its first 5K policy steps
 of training. mwm-reward-x10 weights the world model's reward loss 10x: the fair comparison's reward probe
 found the ``small`` MWM's reward model under-predicting the rare large rewards, and this weight lifting
-its fit (benchmarks/results/fair_cpu/README.md).
+its fit (benchmarks/results/fair_cpu/README.md). Two variants depart from the paper, as remedies the
+representation probe tests (benchmarks/representation_probe.py): mwm-free-nats-1 (DreamerV3's free nats:
+no KL gradient below 1 nat a step) and mwm-paper-ratios (the paper's AE frames per world-model frame,
+the feature weight of 256 channels and a longer AE-only start, at the preset's sizes).
 """
 
 from __future__ import annotations
@@ -38,6 +41,20 @@ from sb3_mwm.benchmarking import (
 )
 from sb3_mwm.common.config import MWMConfig, get_config
 
+
+def paper_ratios(config: MWMConfig) -> dict:
+    """The paper's ratios at ``config``'s sizes: AE frames per world-model frame (1 024 / 2 500), the feature
+    loss weighted as if summed over 256 channels, and 4 000 AE-only updates with a 2 000-update warm-up."""
+    world_model_frames = config.batch_size * config.batch_length
+    ae_batch = -(-round(1024 / 2500 * world_model_frames) // 32) * 32  # rounded up to a multiple of 32
+    return {
+        "ae_batch_size": max(ae_batch, config.ae_batch_size),
+        "reconstruction_scale": 256 / config.ae_width,
+        "ae_init_updates": 4000,
+        "ae_warmup": 2000,
+    }
+
+
 # A variant's overrides: fixed, or a function of the config it changes (the preset with --config applied).
 VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm": ("mwm", {}),
@@ -53,6 +70,9 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm-reward-x10": ("mwm", {"reward_scale": 10.0}),
     "mwm-reward-gaussian": ("mwm", {"reward_dist": "gaussian"}),  # DreamerV2's head: ½ squared error on raw rewards
     "mwm-ae-init-paper": ("mwm", {"ae_init_updates": 5000, "ae_warmup": 2500}),
+    # Departures from the paper, remedies the probe tests (benchmarks/representation_probe.py).
+    "mwm-free-nats-1": ("mwm", {"free_bits": 1.0}),  # DreamerV3's free nats: no KL gradient below 1 nat a step
+    "mwm-paper-ratios": ("mwm", paper_ratios),
     "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),

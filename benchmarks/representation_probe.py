@@ -1,0 +1,185 @@
+"""What a world model can learn from a representation: MWM's AE tokens against DreamerV2's pixels, on a fixed replay.
+
+    python benchmarks/representation_probe.py --tasks door-lock reach --variants mwm dreamerv2 --amp none bf16
+    python benchmarks/representation_probe.py --tasks door-lock --variants mwm-paper-ratios --ae-updates 4000
+    python benchmarks/representation_probe.py --table-only     # probe.md from the records in --out
+
+For each task, a replay is recorded once and cached (``$SB3_MWM_CACHE``, default ``~/.cache/sb3_mwm``): the
+runs' 5 000-step random prefill plus episodes of Meta-World's scripted policy at four action-noise levels,
+and held-out episodes of the same kinds. For each variant (``benchmarks/ablations.py``'s names) and
+precision, MWM's AE trains alone for its AE-only budget, then a fresh world model trains for
+``--wm-updates`` on its tokens, with the AE frozen and with it training on; DreamerV2's world model trains
+as many updates on the pixels. Each configuration writes ``records/<task>_<variant>_<amp>.json`` (command,
+config, CPU, commit, the replay's episodes, every measurement) and is skipped when its record exists;
+``probe.md`` is the table of every record. See :mod:`sb3_mwm.probe` for the measures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))  # ablations.py, beside this script
+
+from ablations import VARIANTS, variant_overrides  # noqa: E402
+
+from sb3_mwm.benchmarking import command_line, environment_record  # noqa: E402
+from sb3_mwm.common.precision import resolve_amp  # noqa: E402
+from sb3_mwm.probe import (  # noqa: E402
+    OPEN_LOOP_STEPS,
+    ProbeReplaySpec,
+    build_probe_replay,
+    run_probe,
+    summarize_probe,
+)
+
+SCREENING_TASKS = ("button-press-topdown", "door-lock", "reach", "drawer-open")
+"""The tasks the ``small`` preset is chosen on (none of the fair comparison's five)."""
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["door-lock", "reach"])
+    parser.add_argument("--variants", nargs="+", default=["mwm", "dreamerv2"], choices=sorted(VARIANTS))
+    parser.add_argument("--preset", default="small")
+    parser.add_argument("--amp", nargs="+", default=["none"], choices=["none", "bf16"], help="precisions to probe")
+    parser.add_argument("--ae-updates", type=int, default=None, help="AE-only updates (default: the config's)")
+    parser.add_argument("--wm-updates", type=int, default=1500)
+    parser.add_argument("--log-every", type=int, default=100)
+    parser.add_argument("--modes", nargs="+", default=["frozen", "training"], choices=["frozen", "training"])
+    parser.add_argument("--settle", type=int, default=300, help="the table's KL is averaged after this many updates")
+    parser.add_argument("--seed", type=int, default=0, help="the replay's and the models' seed")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--cache", default=None, help="folder of the cached replays")
+    parser.add_argument(
+        "--replay-kwarg", action="append", default=[], metavar="KEY=VALUE", help="a ProbeReplaySpec field"
+    )
+    parser.add_argument("--out", default="benchmarks/results/representation_probe")
+    parser.add_argument("--table-only", action="store_true", help="write probe.md from the records; no training")
+    return parser.parse_args(argv)
+
+
+def replay_spec(task: str, seed: int, pairs: list[str]) -> ProbeReplaySpec:
+    """The replay of ``task`` with ``--replay-kwarg`` fields."""
+    from sb3_mwm.common.config import parse_overrides
+
+    fields = parse_overrides(pairs)
+    if "noise_levels" in fields:
+        fields["noise_levels"] = tuple(fields["noise_levels"])
+    try:
+        return ProbeReplaySpec(task=task, seed=seed, **fields)
+    except TypeError as error:
+        raise SystemExit(f"--replay-kwarg: {error}") from error
+
+
+def _cell(value, digits: int = 2) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def table(records: list[dict]) -> str:
+    """The markdown table of every record, a row per (task, variant, precision, mode)."""
+    lines = [
+        "| task | variant | precision | world model on | token variance at start | KL after settling (min) | "
+        "target explained | reward R² filtering | open loop "
+        + " / ".join(map(str, OPEN_LOOP_STEPS))
+        + " | s / update |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for record in sorted(records, key=lambda r: (r["task"], r["variant"], r["amp"])):
+        for mode, row in record["summary"].items():
+            loop = " / ".join(_cell(row[f"reward_r2_open_loop_{h}"]) for h in OPEN_LOOP_STEPS)
+            kl = f"{row['kl_after_settle']:.2f} ({row['kl_min_after_settle']:.2f})"
+            lines.append(
+                f"| {record['task']} | {record['variant']} | {record['amp']} | {mode} | "
+                f"{_cell(row['token_variance_start'], 3)} | {kl} | "
+                f"{row['explained']:.2f} | {row['reward_r2']:.2f} | {loop} | {row['seconds_per_wm_update']:.2f} |"
+            )
+    return "\n".join(lines)
+
+
+def write_table(out: pathlib.Path) -> str:
+    records = [json.loads(path.read_text()) for path in sorted(out.glob("records/*.json"))]
+    if not records:
+        raise SystemExit(f"no records/*.json under {out}")
+    first = records[0]
+    settle = first["settings"]["settle"]
+    text = "\n".join(
+        [
+            "# Representation probe",
+            "",
+            f"Preset `{first['preset']}`; each world model {first['settings']['wm_updates']} updates on the same "
+            f"replay; KL in nats a step averaged over the logs after {settle} updates; target explained: the share "
+            "of the reconstruction target's variance across held-out frames that the decoder predicts while "
+            "filtering; reward R² on the held-out episodes (open loop: after 5 observed steps). Rebuild: "
+            "`python benchmarks/representation_probe.py --table-only --out " + str(out) + "`; each row's "
+            "command, config, CPU and commit are in `records/`.",
+            "",
+            table(records),
+            "",
+        ]
+    )
+    (out / "probe.md").write_text(text)
+    return text
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    out = pathlib.Path(args.out)
+    if args.table_only:
+        print(write_table(out))
+        return
+    torch.set_num_threads(args.threads)
+    (out / "records").mkdir(parents=True, exist_ok=True)
+    command = command_line("benchmarks/representation_probe.py", argv)
+    for task in args.tasks:
+        spec = replay_spec(task, args.seed, args.replay_kwarg)
+        folder = build_probe_replay(spec, args.cache)
+        episodes = json.loads((folder / "episodes.json").read_text())
+        for variant in args.variants:
+            algo = VARIANTS[variant][0]
+            for amp in args.amp:
+                resolved = resolve_amp(amp, "cpu")
+                path = out / "records" / f"{task}_{variant}_{resolved}.json"
+                if path.exists():
+                    print(f"{path.name}: recorded; skipped")
+                    continue
+                overrides = {**variant_overrides(variant, args.preset, {}), "amp": resolved}
+                print(f"{task} {variant} {resolved}", flush=True)
+                result = run_probe(
+                    folder,
+                    algo,
+                    args.preset,
+                    overrides,
+                    ae_updates=args.ae_updates,
+                    wm_updates=args.wm_updates,
+                    log_every=args.log_every,
+                    modes=tuple(args.modes),
+                    seed=args.seed,
+                )
+                record = {
+                    "task": task,
+                    "variant": variant,
+                    "algo": algo,
+                    "amp": resolved,
+                    "preset": args.preset,
+                    "overrides": overrides,
+                    "settings": {
+                        key: getattr(args, key) for key in ("ae_updates", "wm_updates", "log_every", "settle", "seed")
+                    },
+                    "command": command,
+                    "environment": environment_record("cpu", args.preset, resolved),
+                    "replay": episodes,
+                    "summary": summarize_probe(result, args.settle),
+                    "result": result,
+                }
+                path.write_text(json.dumps(record, indent=1))
+                print(f"wrote {path}")
+    print(write_table(out))
+
+
+if __name__ == "__main__":
+    main()
