@@ -19,6 +19,7 @@ import torch
 
 import sb3_mwm  # noqa: F401  (registers the MetaWorld*-v2 ids)
 from sb3_mwm import MWM
+from sb3_mwm.common.callbacks import progress_arguments
 from sb3_mwm.common.precision import device_name
 from sb3_mwm.common.visuals import rollout
 from sb3_mwm.envs import metaworld_env_id
@@ -42,6 +43,8 @@ class Args:
     """TensorBoard log folder (off when not given)."""
     save: str = "mwm_metaworld"
     """Where the trained model is saved (.zip)."""
+    progress_interval: float = 60.0
+    """Seconds between progress lines when the output is not a terminal (a progress bar on one)."""
 
 
 def parse_args() -> Args:
@@ -51,7 +54,7 @@ def parse_args() -> Args:
         if field.type == "bool":
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
         else:
-            kind = int if field.type == "int" else str
+            kind = {"int": int, "float": float}.get(field.type, str)
             parser.add_argument(flag, type=kind, default=field.default)
     return Args(**vars(parser.parse_args()))
 
@@ -86,7 +89,7 @@ def main() -> None:
     )
 
     start = time.time()
-    model.learn(args.steps, progress_bar=True)
+    model.learn(args.steps, **progress_arguments(args.progress_interval))  # a bar on a terminal, else a line a minute
     print(f"Trained in {time.time() - start:.0f} s")
 
     # Evaluate on the training env itself: several Meta-World renderers in one process corrupt frames upstream.

@@ -92,7 +92,12 @@ def cmd_train(args) -> None:
     except (TypeError, ValueError) as error:
         raise CLIError(str(error)) from error
     print(f"{args.algo} ({model.config.preset} preset) on {args.env_id} for {args.steps} policy steps, {model.device}")
-    model.learn(args.steps, progress_bar=args.progress)
+    if args.progress:  # a bar on a terminal, else a line a minute
+        from sb3_mwm.common.callbacks import progress_arguments
+
+        model.learn(args.steps, **progress_arguments())
+    else:
+        model.learn(args.steps)
     model.save(args.save)
     print(f"Saved to {args.save if str(args.save).endswith('.zip') else str(args.save) + '.zip'}")
     env.close()
@@ -200,7 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--device", default="auto")
     train.add_argument("--verbose", type=int, default=0)
     train.add_argument("--fast-render", action=argparse.BooleanOptionalAction, default=False)
-    train.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bar")
+    train.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="a progress bar on a terminal, else a progress line every minute",
+    )
     train.set_defaults(run=cmd_train)
 
     evaluate = commands.add_parser("eval", help="evaluate a saved model (deterministic actions)")

@@ -8,7 +8,7 @@ from stable_baselines3.common.logger import Image, KVWriter, Logger, Video
 
 from sb3_mwm import MWM, DreamerV2
 from sb3_mwm.cli import main
-from sb3_mwm.common.callbacks import RolloutVideoCallback
+from sb3_mwm.common.callbacks import ProgressLines, RolloutVideoCallback, progress_arguments
 from sb3_mwm.common.visuals import prediction_video, reconstruction_grid
 from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
 from sb3_mwm.dreamerv2.policies import DreamerV2Policy
@@ -84,6 +84,38 @@ def test_rollout_video_callback():
     model.logger.dump(model.num_timesteps)
     video = capture.values["eval/rollout"]
     assert video.frames.shape == (1, 21, 3, 64, 64)  # the reset frame and 20 steps
+
+
+class SlowPointMass(PixelPointMass):
+    """The point mass at ~100 steps/s, so that a short run lasts long enough for timed progress lines."""
+
+    def step(self, action):
+        import time
+
+        time.sleep(0.01)
+        return super().step(action)
+
+
+def test_progress_lines_keep_coming_without_a_terminal_also_during_the_autoencoder_initialisation():
+    import io
+    import re
+
+    out = io.StringIO()
+    # 200 AE-only updates take several of the 0.2 s intervals: lines must appear while no env step runs.
+    model = MWM(SlowPointMass(episode_length=20), seed=0, **{**FAST, "ae_init_updates": 200})
+    model.learn(80, **progress_arguments(0.2, stream=out))
+    lines = out.getvalue().splitlines()
+    assert len(lines) >= 4
+    assert all(re.match(r"[\d,]+/80 policy steps \(\d+ %\) \| [\d.]+ steps/s", line) for line in lines)
+    assert any("autoencoder initialisation" in line and "/200 updates" in line for line in lines)
+    assert lines[-1].startswith("80/80 policy steps (100 %)") and "min left" not in lines[-1]
+    assert any("last " in line and "episodes: return" in line for line in lines)  # 20-step episodes ended
+    # On a terminal, SB3's bar; an interval must be positive.
+    tty = io.StringIO()
+    tty.isatty = lambda: True
+    assert progress_arguments(stream=tty) == {"progress_bar": True}
+    with pytest.raises(ValueError, match="interval must be > 0"):
+        ProgressLines(0)
 
 
 def test_cli_envs_lists_the_fifty_metaworld_ids(capsys):
