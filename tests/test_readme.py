@@ -1,5 +1,6 @@
-"""The README's commands and snippets run as written: the Quickstart is what CI runs, every command-line
-example parses with its parser, and every Python snippet imports names that exist."""
+"""The user docs (README and docs/) as written: the Quickstart is what CI runs, every command-line example
+parses with its parser, the README's Python snippets run, every relative link resolves, and no path of
+one machine appears."""
 
 import ast
 import importlib
@@ -12,17 +13,20 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "benchmarks" / "README.md"]
+"""The pages a user reads."""
 
 
-def fenced_blocks(language: str) -> list[str]:
-    """The README's fenced code blocks of ``language``."""
-    return re.findall(rf"```{language}\n(.*?)```", README, flags=re.S)
+def fenced_blocks(language: str, text: str = README) -> list[str]:
+    """The fenced code blocks of ``language`` in ``text`` (the README by default)."""
+    return re.findall(rf"```{language}\n(.*?)```", text, flags=re.S)
 
 
 def shell_commands() -> list[str]:
-    """Every command of the README's bash blocks, comments stripped and continuation lines joined."""
+    """Every command of the user docs' bash blocks, comments stripped and continuation lines joined."""
     commands = []
-    for block in fenced_blocks("bash"):
+    blocks = [block for page in DOCS for block in fenced_blocks("bash", page.read_text())]
+    for block in blocks:
         for line in block.replace("\\\n", " ").splitlines():
             line = line.split("  #")[0].strip()
             if line and not line.startswith("#"):
@@ -82,3 +86,81 @@ def test_readme_python_snippets_import_what_exists(index):
         imported = importlib.import_module(module)
         if name is not None:
             assert hasattr(imported, name), f"README imports {name} from {module}, which has no such name"
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a markdown heading."""
+    text = re.sub(r"[`*_]", "", heading.strip().lower())
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def test_docs_links_resolve_and_name_no_machine_path():
+    checked = 0
+    for page in DOCS:
+        text = page.read_text()
+        prose = re.sub(r"```.*?```", "", text, flags=re.S)
+        for target in re.findall(r"\]\(([^)\s]+)\)", prose):
+            if re.match(r"[a-z]+://|mailto:", target):
+                continue
+            path, _, anchor = target.partition("#")
+            file = (page.parent / path).resolve() if path else page
+            assert file.exists(), f"{page.relative_to(ROOT)} links to {target}, which does not exist"
+            if anchor and file.suffix == ".md":
+                headings = [_slug(h) for h in re.findall(r"^#+ (.*)$", file.read_text(), flags=re.M)]
+                assert anchor in headings, f"{page.relative_to(ROOT)} links to {target}: no such heading"
+            checked += 1
+        machine_paths = re.findall(r"(?<![\w.~])/(?:work|home|root|tmp|mnt|opt)/\S*", text)
+        assert not machine_paths, f"{page.relative_to(ROOT)} names paths of one machine: {machine_paths}"
+    assert checked >= 20
+    assert len(README.splitlines()) <= 250, "the README stays short: details go to docs/"
+
+
+def test_the_papers_gpu_command_trains_at_the_tasks_budget():
+    """Every documented run of the example at the paper's preset trains its task's budget (1 policy step =
+    2 env steps)."""
+    from sb3_mwm.envs import METAWORLD_BUDGETS
+
+    sys.path.insert(0, str(ROOT / "examples"))
+    import train_metaworld
+
+    found = 0
+    for page in DOCS:
+        for command in re.findall(r"python examples/train_metaworld\.py[^`\n]*", page.read_text()):
+            words = shlex.split(command)[2:]
+            if "--preset" not in words or words[words.index("--preset") + 1] != "metaworld":
+                continue
+            with pytest.MonkeyPatch.context() as patch:
+                patch.setattr(sys, "argv", ["train_metaworld.py", *words])
+                args = train_metaworld.parse_args()
+            assert args.steps == METAWORLD_BUDGETS[args.task] // 2, f"{command}: not {args.task}'s budget"
+            found += 1
+    assert found >= 1
+
+
+def test_readme_python_snippets_run(tmp_path, monkeypatch):
+    """Each README snippet runs as written, on short episodes and with learning cut to a few random steps
+    (the paper-size model is built, saved, loaded and evaluated)."""
+    import gymnasium
+
+    from sb3_mwm.common.algorithm import DreamerAlgorithm
+
+    make, learn = gymnasium.make, DreamerAlgorithm.learn
+
+    def short_episodes(env_id, *args, **kwargs):
+        if str(env_id).startswith("MetaWorld"):
+            kwargs = {"episode_length": 20, "fast_render": True, **kwargs}
+        return make(env_id, *args, **kwargs)
+
+    def few_steps(self, total_timesteps, *args, **kwargs):
+        return learn(self, min(total_timesteps, 30), *args, **kwargs)
+
+    monkeypatch.setattr(gymnasium, "make", short_episodes)
+    monkeypatch.setattr(DreamerAlgorithm, "learn", few_steps)
+    monkeypatch.chdir(tmp_path)
+    snippets = fenced_blocks("python")
+    assert len(snippets) >= 2
+    for snippet in snippets:
+        namespace = {}
+        exec(compile(snippet, "README.md", "exec"), namespace)
+    assert (tmp_path / "mwm_push.zip").exists() and (tmp_path / "mwm_drawer_close.zip").exists()
+    assert namespace["action"].shape == (4,) and namespace["state"] is not None
