@@ -3,24 +3,23 @@
 # core with one torch thread, seed by seed over the tasks, 50K env steps, 10 episodes every 10K. A killed
 # queue restarted with the same OUT resumes each run from its last checkpoint (taken at every evaluation point
 # and at every piece of 250 policy steps between them, ~5 minutes of a `small` run on one fp32 core: a
-# session's end loses at most that; a checkpoint takes ~1 s).
+# machine's shutdown loses at most that; a checkpoint takes ~1 s).
 #
 # With the project's venv active (. .venv/bin/activate), one queue per method:
-#   nohup bash benchmarks/fair_cpu.sh mwm 0 /work/runs/fair > fair_mwm.log 2>&1 &
-#   nohup bash benchmarks/fair_cpu.sh dreamerv2 1 /work/runs/fair > fair_dreamerv2.log 2>&1 &
+#   nohup bash benchmarks/fair_cpu.sh mwm 0 ~/fair > fair_mwm.log 2>&1 &
+#   nohup bash benchmarks/fair_cpu.sh dreamerv2 1 ~/fair > fair_dreamerv2.log 2>&1 &
 # or two queues over both methods (`both`), which keep both cores busy to the last run: each takes the next
 # run that no other queue holds (a lock per run, `queue.lock` in its folder; the runner's own `run.lock`
 # refuses a second process on a run in any case), runs already started first, then (task, seed) by
 # (task, seed), MWM and DreamerV2 of one pair next to each other:
-#   nohup bash benchmarks/fair_cpu.sh both 0 /work/runs/fair > fair_0.log 2>&1 &
-#   sleep 5; nohup bash benchmarks/fair_cpu.sh both 1 /work/runs/fair > fair_1.log 2>&1 &
+#   nohup bash benchmarks/fair_cpu.sh both 0 ~/fair > fair_0.log 2>&1 &
+#   sleep 5; nohup bash benchmarks/fair_cpu.sh both 1 ~/fair > fair_1.log 2>&1 &
 # or one queue on both cores with two torch threads (THREADS=2): each run takes ~0.74 of the time (the
 # `small` MWM on a 2-core Zen 3, 2026-12-22: ~0.62 s a policy step against ~0.84 with a second run on the
-# other core) for ~0.68 of the two queues' throughput, so a run spans fewer session ends, where a machine
-# replaced between sessions takes an unfinished run with it:
-#   THREADS=2 nohup bash benchmarks/fair_cpu.sh both 0-1 /work/runs/fair > fair_01.log 2>&1 &
+# other core) for ~0.68 of the two queues' throughput, so each run finishes sooner:
+#   THREADS=2 nohup bash benchmarks/fair_cpu.sh both 0-1 ~/fair > fair_01.log 2>&1 &
 # then
-#   python benchmarks/metaworld50.py --summary-only --out /work/runs/fair   # summary.md, aggregate.md, plots
+#   python benchmarks/metaworld50.py --summary-only --out ~/fair   # summary.md, aggregate.md, plots
 #
 # Keep OUT outside the work tree (checkpoints and replays are GBs); copy result.json and training_log.csv into
 # benchmarks/results/fair_cpu/runs/ and run --summary-only there. CODE (default: this checkout) is imported
@@ -37,7 +36,7 @@ case "$algo" in
   *) echo "fair_cpu.sh: the first argument is mwm, dreamerv2 or both, got '$algo'" >&2; exit 2 ;;
 esac
 code=${CODE:-$(cd "$(dirname "$0")/.." && pwd)}
-# BUDGET_SCALE=0.2 resumes every finished run (kept with its replay) to 100K env steps: the issue's rule when
+# BUDGET_SCALE=0.2 resumes every finished run (kept with its replay) to 100K env steps: the comparison's rule when
 # the aggregate CIs overlap at 50K. A finished run without its replay (or with only its record, restored by
 # benchmarks/fair_cpu_restore.sh on a new machine) stops the queue with an error: move its folder away to run
 # it again from the start.

@@ -2,7 +2,7 @@
 # Rebuild the fair comparison's run folder on a new machine from the committed records, so that the queues
 # (benchmarks/fair_cpu.sh) skip the runs that finished and start the others:
 #
-#   bash benchmarks/fair_cpu_restore.sh /work/runs/fair [/work/runs/code7 COMMIT]
+#   bash benchmarks/fair_cpu_restore.sh ~/fair [~/fair_code COMMIT]
 #
 # Copies result.json and training_log.csv of every *finished* run in benchmarks/results/fair_cpu/runs/ into
 # OUT/runs/<run>/ where OUT has no record of it yet (a record of a run in progress is left out: with no
@@ -10,7 +10,7 @@
 # commit, also makes that detached git worktree (the code the queues import) if it is not there. RECORDS
 # (default: benchmarks/results/fair_cpu/runs) is the folder the records are read from.
 set -euo pipefail
-out=${1:?output folder, e.g. /work/runs/fair}
+out=${1:?output folder, e.g. ~/fair}
 repo=$(cd "$(dirname "$0")/.." && pwd)
 if [ $# -ge 3 ] && [ ! -d "$2" ]; then
   git -C "$repo" worktree prune

@@ -2,7 +2,7 @@
 
     python benchmarks/gpu_check.py --out OUT_DIR [--device cuda] [--iterations 3] [--budget-s 540]
 
-Meant for a session that is lent a GPU for a few minutes, on a machine with PyTorch but no package
+Meant for a GPU machine lent for a few minutes, on a machine with PyTorch but no package
 registry. What it lacks travels as pure-Python wheels in ``.gpu_wheels/`` (git-ignored), fetched
 beforehand where a registry is reachable::
 
@@ -14,7 +14,7 @@ its own process, with the smaller of its cap and what is left of ``--budget-s``,
 or an overrun still leaves the other steps' results:
 
 1. ``benchmarks/throughput.py`` at paper size, eager fp32 / bf16 / fp16 in one process (the JSON a
-   GPU session is lent for, so it goes first);
+   short GPU loan is for, so it goes first);
 2. the precision tests (``tests/test_precision.py``) on the device (``SB3_MWM_TEST_DEVICE``): bf16 /
    fp16 autocast and ``torch.compile`` compute eager fp32's losses within their precision;
 3. a short tiny-preset ``learn`` of MWM and DreamerV2 on the pixel point mass per precision (fp32,
@@ -37,6 +37,7 @@ import pathlib
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import zipfile
 
@@ -117,7 +118,11 @@ def main(argv=None) -> int:
     parser.add_argument("--iterations", type=int, default=3, help="throughput rounds")
     parser.add_argument("--learn-steps", type=int, default=600, help="policy steps of each short learn run")
     parser.add_argument("--wheels", default=str(ROOT / ".gpu_wheels"), help="folder of carried wheels")
-    parser.add_argument("--site", default="/tmp/gpu_check_site", help="where the wheels are unpacked")
+    parser.add_argument(
+        "--site",
+        default=str(pathlib.Path(tempfile.gettempdir()) / "gpu_check_site"),
+        help="where the wheels are unpacked",
+    )
     parser.add_argument("--budget-s", type=float, default=540, help="time for all steps; each gets its share")
     parser.add_argument("--skip", nargs="*", default=[], choices=["tests", "learn", "throughput", "compile"])
     args = parser.parse_args(argv)
@@ -140,7 +145,7 @@ def main(argv=None) -> int:
     throughput += ["--iterations", str(args.iterations), "--device", args.device]
     # bf16 only where the device runs it natively (an AVX2-only CPU emulates it ~40x slower).
     amps = ["none", "bf16", "fp16"] if cuda else ["none", "bf16"] if native_bf16("cpu") else ["none"]
-    # (name, command, cap as a share of the budget). The eager throughput, the result a GPU session is
+    # (name, command, cap as a share of the budget). The eager throughput, the result a short GPU loan is
     # for, runs first; the compiled one, whose compilation may take longest, last. Each step gets
     # the smaller of its cap and what is left, and the record is rewritten after every step, so a
     # command killed from outside still leaves what was done.

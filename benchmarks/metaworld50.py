@@ -5,7 +5,7 @@
     python benchmarks/metaworld50.py --tasks reach push --seeds 0 --budget-scale 0.01 --preset tiny
     python benchmarks/metaworld50.py --launcher ray --ray-address auto --device cuda
     python benchmarks/metaworld50.py --summary-only --out benchmarks/results/learning_cpu   # tables from results
-    python benchmarks/metaworld50.py --summary-only --collect /work/runs/fair --out benchmarks/results/fair_cpu
+    python benchmarks/metaworld50.py --summary-only --collect RUNS --out benchmarks/results/fair_cpu   # from RUNS/runs
 
 Each (task, seed) run trains for the paper's budget (500K / 1M / 2M / 3M env steps), evaluates every
 20K env steps with 10 deterministic episodes (success = success at any step), checkpoints, and resumes

@@ -665,7 +665,7 @@ def _learn_until(model, point: int, spec: RunSpec, after_checkpoint=None) -> Non
 
 def _checkpoint(model, folder: pathlib.Path) -> None:
     """Save model and replay as one pair: both written beside the current pair first, then swapped in by
-    renames that :func:`_recover_checkpoint` finishes or undoes after a kill at any moment (a session's end
+    renames that :func:`_recover_checkpoint` finishes or undoes after a kill at any moment (a machine's shutdown
     kills the runs wherever they are), so a resume never meets a replay newer than its model, nor none."""
     replay, fresh, old = folder / "replay", folder / "replay.new", folder / "replay.old"
     model_new = folder / "checkpoint.tmp.zip"
@@ -714,7 +714,7 @@ def _recover_checkpoint(folder: pathlib.Path) -> str | None:
 def _die_with_parent() -> None:
     """Linux: have the kernel SIGTERM this worker when the launcher that started it dies.
 
-    A launcher killed by a signal (a queue stopped by hand, a session's end) runs no clean-up, and its pool
+    A launcher killed by a signal (a queue stopped by hand, a machine's shutdown) runs no clean-up, and its pool
     workers would train on, orphaned, beside the next queue that resumes the same run.
     """
     import multiprocessing
@@ -749,7 +749,7 @@ def _policy_steps(specs: list[RunSpec], done: set[str]) -> dict[str, int]:
 
 def _status(specs: list[RunSpec], done: set[str], running: set[str], started: float, start_steps: int = 0) -> str:
     """One status block; the ETA counts only the steps made since `started` (a resumed run's earlier
-    steps were made in another session and say nothing about this one's speed)."""
+    steps were made by another process and say nothing about this one's speed)."""
     steps = _policy_steps(specs, done)
     total_steps = sum(spec.eval_points()[-1] for spec in specs)
     done_steps = sum(steps.values())

@@ -151,7 +151,7 @@ def cmd_video(args) -> None:
 
 
 def _write_figures(model, episode, folder) -> None:
-    """README pictures: the AE's reconstruction grid and an open-loop prediction strip."""
+    """The docs' pictures: the AE's reconstruction grid and an open-loop prediction strip."""
     import imageio
     import torch
 

@@ -1,4 +1,4 @@
-"""Where a world-model agent breaks: its world model's fit on recorded episodes (the learning issue's point 5).
+"""Where a world-model agent breaks: its world model's fit on recorded episodes.
 
 :func:`world_model_diagnostics` reads a trained MWM or DreamerV2 policy against episodes from a replay and
 measures, in the units both methods share, what the logged losses cannot compare across methods:

@@ -1,4 +1,4 @@
-"""DreamerV2's actor-critic, learned in imagination (SPEC §4, paper eqs. 10-12)."""
+"""DreamerV2's actor-critic, learned in imagination (paper eqs. 10-12)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Sequence replay for world models: uint8 frames per env and episode, fixed-length windows (SPEC §5)."""
+"""Sequence replay for world models: uint8 frames per env and episode, fixed-length windows."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Every hyperparameter in one place, with the paper's values as defaults (SPEC §2-§5, §9)."""
+"""Every hyperparameter in one place, with the paper's values (its appendix, the authors' code) as defaults."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ class MWMConfig:
     Units: ``learning_starts``, ``train_every`` and ``buffer_size`` count policy steps.
     """
 
-    # --- Autoencoder (SPEC §2) ---
+    # --- Autoencoder (paper §4.1, appendix E.1) ---
     image_size: int = 64
     """Frame height and width."""
     patch_size: int = 8
@@ -63,7 +63,7 @@ class MWMConfig:
     ae_init_updates: int = 5000
     """AE-only updates right after random exploration."""
 
-    # --- World model (SPEC §3) ---
+    # --- World model (paper §4.2, appendix E.2) ---
     wm_input: str = "all"
     """World-model input: ``"all"`` 65 AE tokens (MWM) or ``"cls"`` the CLS token only (appendix I)."""
     wm_width: int = 128
@@ -109,7 +109,7 @@ class MWMConfig:
     batch_length: int = 50
     """World-model batch: steps per sequence."""
 
-    # --- Behaviour (SPEC §4) ---
+    # --- Behaviour (DreamerV2's actor-critic) ---
     horizon: int = 15
     gamma: float = 0.99
     lambda_: float = 0.95
@@ -135,13 +135,13 @@ class MWMConfig:
     adam_eps: float = 1e-5
     grad_clip: float = 100.0
 
-    # --- Schedule and replay (SPEC §5) ---
+    # --- Schedule and replay ---
     learning_starts: int = 5000
     train_every: int = 5
     buffer_size: int = 2_000_000
     prioritize_ends: bool = True
 
-    # --- DreamerV2 baseline only (SPEC §9) ---
+    # --- DreamerV2 baseline only ---
     cnn_depth: int = 48
     """Channels of DreamerV2's first conv (then x2, x4, x8)."""
     dreamer_encoder: str = "cnn"
@@ -246,7 +246,7 @@ PRESETS: dict[str, dict] = {
     "dmc": {"batch_size": 16, "reward_norm_momentum": None, "prioritize_ends": False},
     "rlbench": {"kl_scale": 0.1, "free_bits": 0.1, "discount_head": True},
     # Sized for a CPU: one 50K-env-step Meta-World run in ~2 hours on one core with native bf16
-    # (README, "Presets"). The paper's structure and schedule are unchanged; only widths, depths,
+    # (docs/mwm.md, "Presets"). The paper's structure and schedule are unchanged; only widths, depths,
     # batches and the AE's initialisation are smaller.
     "small": {
         "stem_channels": (16, 32, 64),
@@ -272,7 +272,7 @@ PRESETS: dict[str, dict] = {
         "batch_length": 32,
         # 250K policy steps: the paper's smallest Meta-World budget (500K env steps), 3 GiB of frames.
         "buffer_size": 250_000,
-        # Half the paper's 48, as MWM's stem and ViT widths halve: both agents shrunk alike (SPEC §9).
+        # Half the paper's 48, as MWM's stem and ViT widths halve: both agents shrunk alike.
         "cnn_depth": 24,
         "amp": "auto",
     },

@@ -90,7 +90,7 @@ class DreamerPolicy(BasePolicy):
         raise NotImplementedError
 
     def build_optimizers(self) -> None:
-        """The world-model, actor and critic optimisers (SPEC §3-§4)."""
+        """The world-model, actor and critic optimisers."""
         config = self.config
         common = {"eps": config.adam_eps, "clip": config.grad_clip, "grad_scaling": config.amp == "fp16"}
         self.model_optimizer = ModuleOptimizer(

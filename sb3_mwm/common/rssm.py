@@ -1,4 +1,4 @@
-"""DreamerV2's recurrent state-space model with discrete latents (SPEC §3)."""
+"""DreamerV2's recurrent state-space model with discrete latents."""
 
 from __future__ import annotations
 

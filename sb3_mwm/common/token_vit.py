@@ -1,4 +1,4 @@
-"""ViTs over tokens: MWM's world-model encoder/decoder of AE tokens (SPEC §3, appendix E.2), reused by DreamerV2-ViT."""
+"""ViTs over tokens: MWM's world-model encoder/decoder of AE tokens (appendix E.2), reused by DreamerV2-ViT."""
 
 from __future__ import annotations
 

@@ -11,8 +11,8 @@ from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 
 # DreamerV2's own settings where it differs from MWM, checked against danijar/dreamerv2 (configs.yaml, nets.py)
 # and APV's Meta-World config (younggyoseo/apv, apv_finetuning/configs.yaml: the "DreamerV2 with larger
-# networks" of Seo et al. that the MWM paper's baseline follows). README, "The DreamerV2 baseline" has the
-# table with every field and where each was read. Everything else is MWM's (SPEC §9).
+# networks" of Seo et al. that the MWM paper's baseline follows). docs/dreamerv2.md has the
+# table with every field and where each was read. Everything else is MWM's.
 DREAMERV2_OVERRIDES: dict[str, Any] = {
     "img_in_activation": True,  # ELU after the prior's input layer (nets.py img_step)
     "free_bits": 0.0,  # kl.free 0.0 (defaults; APV metaworld); dmc_vision has 1.0

@@ -1,4 +1,4 @@
-"""DreamerV2's CNN image encoder and transposed-CNN image decoder (SPEC §9)."""
+"""DreamerV2's CNN image encoder and transposed-CNN image decoder (the paper's baseline, with larger networks)."""
 
 from __future__ import annotations
 

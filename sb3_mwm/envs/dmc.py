@@ -1,4 +1,4 @@
-"""DeepMind Control Suite tasks from pixels (SPEC §6)."""
+"""DeepMind Control Suite tasks from pixels (the paper's appendix F)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Meta-World tasks under the MWM paper's pixel protocol (SPEC §6)."""
+"""Meta-World tasks under the MWM paper's pixel protocol (appendix F)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ logger = logging.getLogger(__name__)
 CAMERA_NAME = "corner2"
 CAMERA_POSITION = (0.75, 0.075, 0.7)
 
-# Budgets in env steps (SPEC §6, appendix F): easy 500K, medium 1M, hard 2M, very hard 3M.
+# Budgets in env steps (appendix F): easy 500K, medium 1M, hard 2M, very hard 3M.
 _BUDGET_GROUPS = {
     500_000: (
         "button-press button-press-topdown button-press-topdown-wall button-press-wall coffee-button "

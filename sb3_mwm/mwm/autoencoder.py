@@ -1,4 +1,4 @@
-"""The masked autoencoder with convolutional feature masking (SPEC §2, paper §4.1 and appendix E.1)."""
+"""The masked autoencoder with convolutional feature masking (paper §4.1 and appendix E.1)."""
 
 from __future__ import annotations
 
