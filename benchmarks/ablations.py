@@ -30,14 +30,12 @@ import argparse
 from collections.abc import Callable
 
 from sb3_mwm.benchmarking import (
-    RunLocked,
     add_metaworld_arguments,
     add_run_arguments,
     command_line,
     metaworld_run_fields,
     metaworld_specs,
-    run_all,
-    summarize,
+    run_and_summarize,
 )
 from sb3_mwm.common.config import MWMConfig, get_config
 
@@ -120,11 +118,7 @@ def main(argv=None) -> None:
         except (TypeError, ValueError) as error:
             raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs: variants {args.variants} x tasks {args.tasks} x seeds {args.seeds}")
-    try:
-        results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
-    except RunLocked as error:  # another process runs one of them: nothing of it was touched
-        raise SystemExit(str(error)) from error
-    print(summarize([r for r in results if r], args.out))
+    print(run_and_summarize(specs, args))
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ import json
 import pathlib
 
 from sb3_mwm.benchmarking import (
-    RunLocked,
     add_metaworld_arguments,
     add_run_arguments,
     budget_groups,
@@ -31,7 +30,7 @@ from sb3_mwm.benchmarking import (
     metaworld_run_fields,
     metaworld_specs,
     per_task_scores,
-    run_all,
+    run_and_summarize,
     summarize,
 )
 from sb3_mwm.envs import METAWORLD_TASKS
@@ -96,11 +95,7 @@ def main(argv=None) -> None:
     except (TypeError, ValueError) as error:  # an unknown task, a bad --config option
         raise SystemExit(str(error)) from error
     print(f"{len(specs)} runs ({len(args.tasks)} tasks x {len(args.seeds)} seeds), {args.algo}, preset {args.preset}")
-    try:
-        results = run_all(specs, args.launcher, args.workers, args.ray_address, poll_seconds=args.poll)
-    except RunLocked as error:  # another process runs one of them: nothing of it was touched
-        raise SystemExit(str(error)) from error
-    print(summarize([r for r in results if r], args.out))
+    print(run_and_summarize(specs, args))
     print(f"Wrote {args.out}/summary.csv, summary.md and curves.png")
 
 

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from sb3_mwm.benchmarking import environment_record
-from sb3_mwm.cli import load_model
 from sb3_mwm.envs import metaworld_env_id
+from sb3_mwm.loading import load_model
 
 STATE_DIMS = 18  # hand xyz, gripper, object 1 xyz + quaternion, object 2 xyz + quaternion
 

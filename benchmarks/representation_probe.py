@@ -2,6 +2,7 @@
 
     python benchmarks/representation_probe.py --tasks door-lock reach --variants mwm dreamerv2 --amp none bf16
     python benchmarks/representation_probe.py --tasks door-lock --variants mwm-paper-ratios --ae-updates 4000
+    python benchmarks/representation_probe.py --tasks door-lock --replay-kwarg episodes_per_level=0   # prefill only
     python benchmarks/representation_probe.py --table-only     # probe.md from the records in --out
 
 For each task, a replay is recorded once and cached (``$SB3_MWM_CACHE``, default ``~/.cache/sb3_mwm``): the
@@ -9,7 +10,9 @@ runs' 5 000-step random prefill plus episodes of Meta-World's scripted policy at
 and held-out episodes of the same kinds. For each variant (``benchmarks/ablations.py``'s names) and
 precision, MWM's AE trains alone for its AE-only budget, then a fresh world model trains for
 ``--wm-updates`` on its tokens, with the AE frozen and with it training on; DreamerV2's world model trains
-as many updates on the pixels. Each configuration writes ``records/<task>_<variant>_<amp>.json`` (command,
+as many updates on the pixels. ``--replay-kwarg episodes_per_level=0`` trains on the random prefill alone (the
+held-out episodes keep the scripted ones). Each configuration writes
+``records/<task>_<mixed|random>_<variant>_<amp>.json`` (command,
 config, CPU, commit, the replay's episodes, every measurement) and is skipped when its record exists;
 ``probe.md`` is the table of every record. See :mod:`sb3_mwm.probe` for the measures.
 """
@@ -76,6 +79,12 @@ def replay_spec(task: str, seed: int, pairs: list[str]) -> ProbeReplaySpec:
         raise SystemExit(f"--replay-kwarg: {error}") from error
 
 
+def replay_kind(spec: ProbeReplaySpec) -> str:
+    """``"mixed"``: the random prefill and the scripted policy's episodes; ``"random"``: the prefill alone (the
+    data a run's world model starts on)."""
+    return "mixed" if spec.episodes_per_level and spec.noise_levels else "random"
+
+
 def _cell(value, digits: int = 2) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
@@ -83,18 +92,19 @@ def _cell(value, digits: int = 2) -> str:
 def table(records: list[dict]) -> str:
     """The markdown table of every record, a row per (task, variant, precision, mode)."""
     lines = [
-        "| task | variant | precision | world model on | token variance at start | KL after settling (min) | "
+        "| task | replay | variant | precision | world model on | token variance at start | KL after settling (min) | "
         "target explained | reward R² filtering | open loop "
         + " / ".join(map(str, OPEN_LOOP_STEPS))
         + " | s / update |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for record in sorted(records, key=lambda r: (r["task"], r["variant"], r["amp"])):
+    for record in sorted(records, key=lambda r: (r["task"], r.get("replay_kind", "mixed"), r["variant"], r["amp"])):
         for mode, row in record["summary"].items():
             loop = " / ".join(_cell(row[f"reward_r2_open_loop_{h}"]) for h in OPEN_LOOP_STEPS)
             kl = f"{row['kl_after_settle']:.2f} ({row['kl_min_after_settle']:.2f})"
             lines.append(
-                f"| {record['task']} | {record['variant']} | {record['amp']} | {mode} | "
+                f"| {record['task']} | {record.get('replay_kind', 'mixed')} | {record['variant']} | {record['amp']} | "
+                f"{mode} | "
                 f"{_cell(row['token_variance_start'], 3)} | {kl} | "
                 f"{row['explained']:.2f} | {row['reward_r2']:.2f} | {loop} | {row['seconds_per_wm_update']:.2f} |"
             )
@@ -143,7 +153,7 @@ def main(argv=None) -> None:
             algo = VARIANTS[variant][0]
             for amp in args.amp:
                 resolved = resolve_amp(amp, "cpu")
-                path = out / "records" / f"{task}_{variant}_{resolved}.json"
+                path = out / "records" / f"{task}_{replay_kind(spec)}_{variant}_{resolved}.json"
                 if path.exists():
                     print(f"{path.name}: recorded; skipped")
                     continue
@@ -162,6 +172,7 @@ def main(argv=None) -> None:
                 )
                 record = {
                     "task": task,
+                    "replay_kind": replay_kind(spec),
                     "variant": variant,
                     "algo": algo,
                     "amp": resolved,

@@ -3,6 +3,7 @@
 from sb3_mwm.common.config import MWMConfig, get_config
 from sb3_mwm.dreamerv2 import DreamerV2, DreamerV2Policy
 from sb3_mwm.envs import register_envs
+from sb3_mwm.loading import load_model
 from sb3_mwm.mwm import MWM, MWMPolicy
 from sb3_mwm.version import __version__
 
@@ -20,5 +21,6 @@ __all__ = [
     "MWMPolicy",
     "__version__",
     "get_config",
+    "load_model",
     "register_envs",
 ]

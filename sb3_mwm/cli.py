@@ -49,21 +49,13 @@ def _parse_overrides(pairs: list[str]) -> dict:
 
 
 def load_model(path: str, env):
-    """Load an MWM or DreamerV2 model, whichever ``path`` holds, checking it against ``env``."""
-    from stable_baselines3.common.save_util import load_from_zip_file
+    """:func:`sb3_mwm.loading.load_model`, its errors as the command line's."""
+    from sb3_mwm.loading import load_model as load
 
-    file = pathlib.Path(path if str(path).endswith(".zip") else f"{path}.zip")
-    if not file.exists():
-        raise CLIError(f"No saved model at {file}")
-    data, _, _ = load_from_zip_file(file, load_data=True, print_system_info=False)
-    policy_name = getattr(data.get("policy_class"), "__name__", "")
-    algorithm = {"MWMPolicy": "mwm", "DreamerV2Policy": "dreamerv2"}.get(policy_name)
-    if algorithm is None:
-        raise CLIError(f"{file} is not an MWM or DreamerV2 model (policy {policy_name or 'unknown'})")
     try:
-        return _algorithms()[algorithm].load(file, env=env)
-    except ValueError as error:  # SB3's space check: the model was trained on another kind of env
-        raise CLIError(f"{file} does not fit this env: {error}") from error
+        return load(path, env)
+    except (FileNotFoundError, ValueError) as error:
+        raise CLIError(str(error)) from error
 
 
 def cmd_envs(args) -> None:

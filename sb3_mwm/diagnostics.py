@@ -24,7 +24,6 @@ Letters: W windows, T steps, H imagined steps, F features.
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 
@@ -39,15 +38,12 @@ def load_run_model(folder: str | os.PathLike):
 
     Raises ``FileNotFoundError`` where the folder has no checkpoint and ``ValueError`` where the file is not
     a model this library loads (the message says which)."""
-    from sb3_mwm.cli import CLIError, load_model
+    from sb3_mwm.loading import load_model
 
     checkpoint = pathlib.Path(folder) / "checkpoint.zip"
     if not checkpoint.exists():
         raise FileNotFoundError(f"{folder} has no checkpoint.zip (was the run started with the benchmark runner?)")
-    try:
-        return load_model(str(checkpoint), env=None)
-    except CLIError as error:
-        raise ValueError(str(error)) from error
+    return load_model(checkpoint)
 
 
 def replay_episodes(
@@ -63,11 +59,10 @@ def replay_episodes(
         raise ValueError(f"pick must be 'last' or 'spread', got {pick!r}")
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
+    from sb3_mwm.common.buffers import saved_replay_meta
+
     folder = pathlib.Path(folder)
-    meta_file = folder / "meta.json"
-    if not meta_file.exists():
-        raise FileNotFoundError(f"{folder} is not a saved replay (no meta.json)")
-    meta = json.loads(meta_file.read_text())
+    meta = saved_replay_meta(folder)
     count_written, capacity = meta["count"][env], meta["capacity"]
     starts = list(meta["episode_starts"][env])
     low = max(count_written - capacity, 0)

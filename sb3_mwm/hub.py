@@ -8,7 +8,6 @@ package is on disk and a clear :class:`HubUploadError` says how to upload it lat
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import pathlib
@@ -189,59 +188,3 @@ def load_from_hub(repo_id: str, filename: str) -> str:
     except ImportError as error:
         raise ImportError("loading from the Hub needs huggingface_sb3: pip install 'sb3-mwm[zoo]'") from error
     return download(repo_id, filename)
-
-
-def push_zoo_model(argv: list[str]) -> None:
-    """``python -m sb3_mwm.zoo push_to_hub``: package and upload a model the zoo trained (its folder layout)."""
-    from sb3_mwm.zoo import register
-
-    parser = argparse.ArgumentParser(prog="python -m sb3_mwm.zoo push_to_hub")
-    parser.add_argument("--algo", required=True, choices=["mwm", "dreamerv2"])
-    parser.add_argument("--env", required=True)
-    parser.add_argument("-f", "--folder", default="logs", help="the zoo's log folder")
-    parser.add_argument("--exp-id", type=int, default=0, help="0: the latest run")
-    parser.add_argument("--repo-id", required=True, help="user_or_org/name")
-    parser.add_argument("--local-dir", default="hub")
-    parser.add_argument("--n-eval-episodes", type=int, default=10)
-    parser.add_argument("--video-episodes", type=int, default=1)
-    parser.add_argument("--token", default=None)
-    algos = register()
-    from rl_zoo3.utils import StoreDict, get_latest_run_id
-
-    parser.add_argument(
-        "--env-kwargs", nargs="+", action=StoreDict, help="env arguments (default: those the run trained with)"
-    )
-    args = parser.parse_args(argv)
-
-    log_path = pathlib.Path(args.folder) / args.algo
-    exp_id = args.exp_id or get_latest_run_id(str(log_path), args.env)
-    run = log_path / f"{args.env}_{exp_id}"
-    path = run / f"{args.env}.zip"
-    if not path.exists():
-        raise SystemExit(f"No zoo model at {path} (train it with `python -m sb3_mwm.zoo train`)")
-    import gymnasium as gym
-    import yaml
-
-    kwargs = {}
-    saved_args = run / args.env / "args.yml"
-    if saved_args.exists():  # the zoo's record of the run: evaluate with the env arguments it trained with
-        kwargs = yaml.load(saved_args.read_text(), Loader=yaml.UnsafeLoader).get("env_kwargs") or {}
-    kwargs.update(args.env_kwargs or {})
-    env = gym.make(args.env, render_mode="rgb_array", **kwargs)
-    model = algos[args.algo].load(path, env=env)
-    folder = package(
-        model,
-        args.env,
-        args.repo_id,
-        args.local_dir,
-        model_name=f"{args.algo}-{args.env}",
-        eval_env=env,
-        n_eval_episodes=args.n_eval_episodes,
-        video_episodes=args.video_episodes,
-    )
-    print(f"Packaged {path} into {folder}")
-    try:
-        url = upload(folder, args.repo_id, args.token)
-    except HubUploadError as error:
-        raise SystemExit(str(error)) from None
-    print(f"Uploaded: {url}")

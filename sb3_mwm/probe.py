@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from sb3_mwm.common.buffers import SequenceReplayBuffer
+from sb3_mwm.common.buffers import SequenceReplayBuffer, saved_replay_meta
 from sb3_mwm.common.config import get_config
 from sb3_mwm.diagnostics import replay_episodes, world_model_diagnostics
 
@@ -233,12 +233,11 @@ def embedding_spread(embed: torch.Tensor) -> dict[str, float]:
 
 # --- the probe ---
 def _algorithm_class(algo: str):
-    from sb3_mwm import MWM, DreamerV2
+    from sb3_mwm import ALGORITHMS
 
-    classes = {"mwm": MWM, "dreamerv2": DreamerV2}
-    if algo not in classes:
-        raise ValueError(f"algo must be one of {sorted(classes)}, got {algo!r}")
-    return classes[algo]
+    if algo not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
+    return ALGORITHMS[algo]
 
 
 def probe_config(algo: str, preset: str, overrides: dict | None = None):
@@ -385,7 +384,7 @@ def run_probe(
     policy = policy_class(OBSERVATION_SPACE, ACTION_SPACE, config=config)
     policy.set_training_mode(True)
     folder = pathlib.Path(replay_folder)
-    meta = json.loads((folder / "train" / "meta.json").read_text())
+    meta = saved_replay_meta(folder / "train")
     replay = SequenceReplayBuffer(
         meta["capacity"], OBSERVATION_SPACE, ACTION_SPACE, prioritize_ends=config.prioritize_ends, storage="memory",
         seed=seed,

@@ -53,7 +53,9 @@ def hyperparams(algo: str) -> dict[str, dict]:
 
     if algo not in ZOO_ALGOS:
         raise ValueError(f"algo must be one of {ZOO_ALGOS}, got {algo!r}")
-    policy = {"mwm": "MWMPolicy", "dreamerv2": "DreamerV2Policy"}[algo]
+    from sb3_mwm import ALGORITHMS
+
+    policy = ALGORITHMS[algo].default_policy
     entries = {}
     for task in METAWORLD_TASKS:  # budgets in env steps, action repeat 2: n_timesteps counts policy steps
         entries[env_id(task)] = {
@@ -91,6 +93,62 @@ def _default_conf(argv: list[str]) -> list[str]:
     return argv
 
 
+def push_zoo_model(argv: list[str]) -> None:
+    """``python -m sb3_mwm.zoo push_to_hub``: package and upload a model the zoo trained (its folder layout)."""
+    from sb3_mwm.hub import HubUploadError, package, upload
+
+    parser = argparse.ArgumentParser(prog="python -m sb3_mwm.zoo push_to_hub")
+    parser.add_argument("--algo", required=True, choices=list(ZOO_ALGOS))
+    parser.add_argument("--env", required=True)
+    parser.add_argument("-f", "--folder", default="logs", help="the zoo's log folder")
+    parser.add_argument("--exp-id", type=int, default=0, help="0: the latest run")
+    parser.add_argument("--repo-id", required=True, help="user_or_org/name")
+    parser.add_argument("--local-dir", default="hub")
+    parser.add_argument("--n-eval-episodes", type=int, default=10)
+    parser.add_argument("--video-episodes", type=int, default=1)
+    parser.add_argument("--token", default=None)
+    algos = register()
+    from rl_zoo3.utils import StoreDict, get_latest_run_id
+
+    parser.add_argument(
+        "--env-kwargs", nargs="+", action=StoreDict, help="env arguments (default: those the run trained with)"
+    )
+    args = parser.parse_args(argv)
+
+    log_path = pathlib.Path(args.folder) / args.algo
+    exp_id = args.exp_id or get_latest_run_id(str(log_path), args.env)
+    run = log_path / f"{args.env}_{exp_id}"
+    path = run / f"{args.env}.zip"
+    if not path.exists():
+        raise SystemExit(f"No zoo model at {path} (train it with `python -m sb3_mwm.zoo train`)")
+    import gymnasium as gym
+    import yaml
+
+    kwargs = {}
+    saved_args = run / args.env / "args.yml"
+    if saved_args.exists():  # the zoo's record of the run: evaluate with the env arguments it trained with
+        kwargs = yaml.load(saved_args.read_text(), Loader=yaml.UnsafeLoader).get("env_kwargs") or {}
+    kwargs.update(args.env_kwargs or {})
+    env = gym.make(args.env, render_mode="rgb_array", **kwargs)
+    model = algos[args.algo].load(path, env=env)
+    folder = package(
+        model,
+        args.env,
+        args.repo_id,
+        args.local_dir,
+        model_name=f"{args.algo}-{args.env}",
+        eval_env=env,
+        n_eval_episodes=args.n_eval_episodes,
+        video_episodes=args.video_episodes,
+    )
+    print(f"Packaged {path} into {folder}")
+    try:
+        url = upload(folder, args.repo_id, args.token)
+    except HubUploadError as error:
+        raise SystemExit(str(error)) from None
+    print(f"Uploaded: {url}")
+
+
 def main(argv: list[str] | None = None) -> None:
     """``python -m sb3_mwm.zoo COMMAND ARGS``: the zoo's ``train``, ``enjoy``, ``record_video``, or our
     ``push_to_hub``, with ``mwm`` and ``dreamerv2`` registered."""
@@ -100,8 +158,6 @@ def main(argv: list[str] | None = None) -> None:
     command, rest = argv[0], argv[1:]
     register()
     if command == "push_to_hub":
-        from sb3_mwm.hub import push_zoo_model
-
         push_zoo_model(rest)
         return
     if command == "train":

@@ -52,13 +52,13 @@ def test_eval_points_follow_the_papers_schedule():
     assert len(points) == 25 and points[0] == 5_000 and points[-1] == 245_000  # 10K, 30K, ..., 490K env steps
 
 
-def test_status_eta_counts_only_this_sessions_steps(tmp_path, monkeypatch):
-    from sb3_mwm import benchmarking
+def test_status_eta_counts_only_this_processs_steps(tmp_path, monkeypatch):
+    from sb3_mwm.benchmarking import launchers as benchmarking
 
     specs = [
         RunSpec(env_id="MetaWorldReach-v2", task=f"t{i}", seed=0, budget=50_000, out=str(tmp_path)) for i in (0, 1)
     ]
-    for spec, steps in zip(specs, (10_000, 5_000)):  # resumed: made in an earlier session
+    for spec, steps in zip(specs, (10_000, 5_000)):  # resumed: made by an earlier process
         spec.folder.mkdir(parents=True)
         (spec.folder / "progress.json").write_text(json.dumps({"policy_steps": steps}))
     running = {s.name for s in specs}
@@ -211,6 +211,12 @@ def test_summary_only_tabulates_the_results_already_there(tmp_path, monkeypatch,
     rows = dict(line.split(",", 1) for line in (tmp_path / "summary.csv").read_text().splitlines())
     assert rows["metaworld_window_close"] == "0.4000,0.5800,0.5467"
     assert "cut at the runs' last step" in summary
+    # The folder's page, from the records alone: setup, the last point per seed beside the paper's, the rebuild.
+    page = (tmp_path / "README.md").read_text()
+    assert len(page.splitlines()) <= 60 and page.startswith("# Meta-World: MWM `small`")
+    assert "Preset `small`; 50K env steps; seeds 0, 1 (2 runs); evaluated every 40K env steps" in page
+    assert "| window-close | 1.0 / 0.6 | 1.00 / 0.90 |" in page and "![learning curves](curves.png)" in page
+    assert f"--summary-only --out {tmp_path}`" in page
     with pytest.raises(SystemExit, match="no runs"):
         metaworld50.main(["--summary-only", "--out", str(tmp_path / "empty")])
 
@@ -870,17 +876,23 @@ def test_aggregate_gives_rliables_estimators_with_stratified_bootstrap_cis():
     # The sentence the README states, at the last step: "ahead" only where P(improvement)'s CI excludes 0.5.
     assert aggregate_statement(out) == (
         "At 50K env steps over 3 task(s) × 3 seed(s): MWM IQM 0.90 [0.90, 0.90] vs DreamerV2 0.20 [0.20, 0.20], "
-        "P(MWM > DreamerV2) = 1.00 [1.00, 1.00]: MWM ahead (its CI excludes 0.5)."
+        "P(MWM > DreamerV2) = 1.00 [1.00, 1.00]: MWM ahead (its CI excludes 0.5); over all 9 paired runs, "
+        "MWM - DreamerV2 = +0.70, exact sign-flip permutation test p = 0.00."
     )
+    assert out["paired"]["mwm - dreamerv2"]["p"] == 2 / 2**9  # only the observed signs and their mirror
     assert aggregate_statement(out, first="dreamerv2", second="mwm").endswith(
-        "= 0.00 [0.00, 0.00]: MWM ahead (its CI excludes 0.5)."
+        "= 0.00 [0.00, 0.00]: MWM ahead (its CI excludes 0.5); over all 9 paired runs, DreamerV2 - MWM = -0.70, "
+        "exact sign-flip permutation test p = 0.00."
     )
     tied = aggregate(
         _records({(m, t, s): [0.1 * s, 0.5, 0.2 * s] for m in ("mwm", "dreamerv2") for t in "ab" for s in range(3)}),
         reps=500,
     )
     assert tied["improvement"]["mwm > dreamerv2"]["value"][-1] == 0.5
-    assert aggregate_statement(tied).endswith(": not separated (its CI includes 0.5).")
+    assert aggregate_statement(tied).endswith(
+        ": not separated (its CI includes 0.5); over all 6 paired runs, MWM - DreamerV2 = +0.00, "
+        "exact sign-flip permutation test p = 1.00."
+    )
     assert aggregate_statement(aggregate(_records({("mwm", "a", 0): [0.5, 0.5, 0.5]}), reps=10)) == ""
     # One run per task: its bootstrap "CI" is the point itself, so nothing is called ahead however far apart.
     single = aggregate(
@@ -888,7 +900,37 @@ def test_aggregate_gives_rliables_estimators_with_stratified_bootstrap_cis():
         reps=200,
     )
     assert single["runs_per_task"] == 1 and single["improvement"]["mwm > dreamerv2"]["ci"][-1] == [1.0, 1.0]
-    assert aggregate_statement(single).endswith(": not called (one run per task: its bootstrap CI has no spread).")
+    assert ": not called (1 run(s) per task: too few for its CI); over all 2 paired runs" in aggregate_statement(single)
+    # Two runs per task: a CI that excludes 0.5 is still too narrow to call a method ahead.
+    two = aggregate(
+        _records(
+            {("mwm", t, s): [0.0, 0.2 * s, 0.9] for t in "ab" for s in (0, 1)}
+            | {("dreamerv2", t, s): [0.0, 0.0, 0.1 * s] for t in "ab" for s in (0, 1)}
+        ),
+        reps=200,
+    )
+    assert two["improvement"]["mwm > dreamerv2"]["ci"][-1][0] > 0.5
+    assert ": not called (2 run(s) per task: too few for its CI)" in aggregate_statement(two)
+
+
+def test_paired_permutation_test_is_exact_and_takes_every_pair():
+    import numpy as np
+
+    from sb3_mwm.benchmarking import paired_permutation_test, paired_scores
+
+    assert paired_permutation_test([1, 1, 1], [0, 0, 0]) == 2 / 8  # all + or all -: 2 of the 8 sign patterns
+    assert paired_permutation_test([1, 0], [0, 1]) == 1.0
+    assert paired_permutation_test([0.5, 0.2], [0.5, 0.2]) == 1.0  # no difference at all
+    # Beyond the exact limit, random sign patterns estimate the same p-value.
+    rng = np.random.default_rng(1)
+    x, y = rng.random(12), rng.random(12)
+    exact = paired_permutation_test(x, y)
+    assert abs(paired_permutation_test(x, y, exact_up_to=5, draws=50_000) - exact) < 0.01
+    # Pairs are (task, seed) both methods reached the step, however many seeds each task has.
+    scores = {("mwm", "a", 0): [0.1], ("mwm", "a", 1): [0.2], ("mwm", "b", 0): [0.3]}
+    scores |= {("dreamerv2", "a", 1): [0.0], ("dreamerv2", "b", 0): [0.1], ("dreamerv2", "c", 0): [0.9]}
+    first, second = paired_scores(_records(scores, steps=(10_000,)), 10_000, "mwm", "dreamerv2")
+    assert first.tolist() == [0.2, 0.3] and second.tolist() == [0.0, 0.1]
 
 
 def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
@@ -928,7 +970,7 @@ def test_aggregate_pairs_the_seeds_and_steps_every_method_has(tmp_path):
 
 
 def test_timed_checkpoints_between_points_and_a_resume_from_one(tmp_path, monkeypatch):
-    import sb3_mwm.benchmarking as benchmarking
+    import sb3_mwm.benchmarking.runner as benchmarking
 
     spec = _tiny_reach_spec(tmp_path, seed=3, checkpoint_minutes=1e-9, chunk_steps=25)
     taken, kill_at = [], [200]
@@ -1035,7 +1077,7 @@ def _pair(folder) -> tuple[str | None, str | None]:
     ],
 )  # fmt: skip
 def test_a_checkpoint_killed_at_any_moment_leaves_a_consistent_pair(tmp_path, monkeypatch, first, kill, expected):
-    import sb3_mwm.benchmarking as benchmarking
+    import sb3_mwm.benchmarking.runner as benchmarking
 
     if not first:
         benchmarking._checkpoint(_TaggedModel("old"), tmp_path)

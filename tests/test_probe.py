@@ -150,13 +150,14 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
         args += ["--replay-kwarg", f"{field}={value}"]
     representation_probe.main(args)
     records = sorted(path.name for path in (tmp_path / "records").glob("*.json"))
-    assert records == ["reach_dreamerv2_none.json", "reach_mwm-free-nats-1_none.json"]
-    record = json.loads((tmp_path / "records" / "reach_mwm-free-nats-1_none.json").read_text())
+    assert records == ["reach_mixed_dreamerv2_none.json", "reach_mixed_mwm-free-nats-1_none.json"]
+    record = json.loads((tmp_path / "records" / "reach_mixed_mwm-free-nats-1_none.json").read_text())
     assert record["overrides"] == {"free_bits": 1.0, "amp": "none"} and record["result"]["config"]["free_bits"] == 1.0
     assert record["command"].startswith("python benchmarks/representation_probe.py --tasks reach")
     assert record["environment"]["cpu_model"] and record["replay"]["spec"]["episode_length"] == 25
     table = (tmp_path / "probe.md").read_text()
-    assert "| reach | mwm-free-nats-1 | none | frozen |" in table and "| reach | dreamerv2 | none | pixels |" in table
+    assert "| reach | mixed | mwm-free-nats-1 | none | frozen |" in table
+    assert "| reach | mixed | dreamerv2 | none | pixels |" in table
     capsys.readouterr()
     representation_probe.main(args)  # every record exists: nothing trains
     assert capsys.readouterr().out.count("recorded; skipped") == 2

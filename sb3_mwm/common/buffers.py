@@ -52,6 +52,15 @@ def available_memory() -> int:
     return 0  # pragma: no cover
 
 
+def saved_replay_meta(path: str | os.PathLike) -> dict:
+    """The metadata of a replay saved by :meth:`SequenceReplayBuffer.save` (capacity, per-env counts and
+    episode starts, ...); ``FileNotFoundError`` where ``path`` holds none."""
+    meta_file = pathlib.Path(path) / "meta.json"
+    if not meta_file.exists():
+        raise FileNotFoundError(f"{path} is not a saved replay (no meta.json)")
+    return json.loads(meta_file.read_text())
+
+
 class SequenceReplayBuffer:
     """Stores every env's stream of steps and samples (B, T) windows from it.
 
@@ -311,10 +320,7 @@ class SequenceReplayBuffer:
         """Read a replay written by :meth:`save` into this buffer: the same shapes, and the same capacity or,
         where the saved replay never wrapped around, a larger one (a run resumed to a larger budget)."""
         path = pathlib.Path(path)
-        meta_file = path / "meta.json"
-        if not meta_file.exists():
-            raise FileNotFoundError(f"{path} is not a saved replay (no meta.json)")
-        meta = json.loads(meta_file.read_text())
+        meta = saved_replay_meta(path)
         mine = (self.n_envs, list(self.obs_shape), self.action_dim)
         theirs = (meta["n_envs"], meta["obs_shape"], meta["action_dim"])
         if mine != theirs:

@@ -1,0 +1,54 @@
+"""The package's layout: one job a module, no import circles, provenance that sees untracked code."""
+
+import ast
+import pathlib
+import subprocess
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "sb3_mwm"
+
+
+def imported_modules(path: pathlib.Path) -> set[str]:
+    """Every module ``path`` imports, at its top or inside functions."""
+    modules = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            modules.add(node.module)
+        elif isinstance(node, ast.Import):
+            modules.update(alias.name for alias in node.names)
+    return modules
+
+
+def test_library_modules_do_not_import_the_command_line_or_rl_zoo3():
+    hub = imported_modules(PACKAGE / "hub.py")
+    assert not any(m.startswith(("rl_zoo3", "sb3_mwm.zoo")) for m in hub), "hub must not know the zoo"
+    for module in (
+        "diagnostics.py",
+        "probe.py",
+        "loading.py",
+        *(f"benchmarking/{p.name}" for p in (PACKAGE / "benchmarking").glob("*.py")),
+    ):
+        assert "sb3_mwm.cli" not in imported_modules(PACKAGE / module), f"{module} imports the command line"
+
+
+def test_benchmarking_is_a_package_of_small_modules():
+    modules = sorted((PACKAGE / "benchmarking").glob("*.py"))
+    assert len(modules) >= 9
+    for module in modules:
+        assert len(module.read_text().splitlines()) <= 400, f"{module.name} does more than one job"
+
+
+def test_git_state_counts_untracked_files_in_the_package_and_benchmarks(monkeypatch):
+    from sb3_mwm.benchmarking import records
+
+    outputs = {"rev-parse": "abc123\n", "status": "", "ls-files": ""}
+
+    def run(command, **kwargs):
+        return subprocess.CompletedProcess(command, 0, stdout=outputs[command[1]], stderr="")
+
+    monkeypatch.setattr(records.subprocess, "run", run)
+    assert records.git_state() == ("abc123", False)
+    outputs["ls-files"] = "benchmarks/new_probe.py\n"
+    assert records.git_state() == ("abc123", True)
+    outputs["ls-files"], outputs["status"] = "", " M sb3_mwm/probe.py\n"
+    assert records.git_state() == ("abc123", True)
