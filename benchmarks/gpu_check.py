@@ -78,7 +78,7 @@ def _step(name: str, command: list[str], timeout: float, env: dict[str, str]) ->
     shown = ["<LEARN_CHECK>" if part == LEARN_CHECK else part for part in command]
     print(f"== {name}: {' '.join(shown)}", flush=True)
     start = time.perf_counter()
-    # A session of its own, so that an overrun kills the step's helpers too (compile workers hold GPUs).
+    # A process group of its own, so that an overrun kills the step's helpers too (compile workers hold GPUs).
     with subprocess.Popen(
         command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
     ) as process:
