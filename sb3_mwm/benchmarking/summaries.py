@@ -155,7 +155,7 @@ def write_results_page(results: list[dict], out, reference: list[dict] | None = 
         f"# Meta-World: {title}",
         "",
         f"Preset `{presets}`; {_budget_label(last)} env steps; seeds {_span([r['seed'] for r in results])} "
-        f"({len(results)} runs{f', {running} in progress' if running else ''}); "
+        f"({len(results)} run{'s' if len(results) != 1 else ''}{f', {running} in progress' if running else ''}); "
         f"{_evaluation_text(evaluation, every)}; commits "
         f"{_commits(results)}; {hardware}.",
         "",
