@@ -106,7 +106,8 @@ def table(records: list[dict]) -> str:
                 f"| {record['task']} | {record.get('replay_kind', 'mixed')} | {record['variant']} | {record['amp']} | "
                 f"{mode} | "
                 f"{_cell(row['token_variance_start'], 3)} | {kl} | "
-                f"{row['explained']:.2f} | {row['reward_r2']:.2f} | {loop} | {row['seconds_per_wm_update']:.2f} |"
+                f"{row['explained']:.2f} | {row['reward_r2']:.2f} | {loop} | {_cell(row.get('reward_r2_trained'))} | "
+                f"{row['seconds_per_wm_update']:.2f} |"
             )
     return "\n".join(lines)
 

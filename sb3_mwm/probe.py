@@ -273,8 +273,16 @@ def _windows(episodes: list[dict], count: int, length: int) -> dict[str, torch.T
 class _Probe:
     """One policy, its replay and the held-out data it is measured on."""
 
-    def __init__(self, policy, replay: SequenceReplayBuffer, heldout: list[dict], eval_frames: int, seed: int):
-        self.policy, self.replay, self.heldout = policy, replay, heldout
+    def __init__(
+        self,
+        policy,
+        replay: SequenceReplayBuffer,
+        heldout: list[dict],
+        trained: list[dict],
+        eval_frames: int,
+        seed: int,
+    ):
+        self.policy, self.replay, self.heldout, self.trained = policy, replay, heldout, trained
         config = policy.config
         self.frames = _frames(heldout, eval_frames)  # (M, C, H, W)
         self.windows = _windows(heldout, max(eval_frames // config.batch_length, 1), config.batch_length)
@@ -322,15 +330,19 @@ class _Probe:
         return out
 
     def diagnostics(self) -> dict:
-        """World-model fit on the held-out episodes: KL, reward R² filtering and open loop, target explained."""
+        """World-model fit on the held-out episodes: KL, reward R² filtering and open loop, target explained;
+        and the reward R² while filtering on as many of the trained-on episodes (``reward_r2_trained``: far
+        above the held-out one, the reward head learned those episodes rather than the task)."""
         self.policy.set_training_mode(False)
         result = world_model_diagnostics(self.policy, self.heldout, context=5, horizon=15, stride=10, seed=self.seed)
+        trained = world_model_diagnostics(self.policy, self.trained, context=5, horizon=15, stride=10, seed=self.seed)
         self.policy.set_training_mode(True)
         filtering, loop = result["filtering"], result["open_loop"]
         return {
             "kl": filtering["kl"],
             "reward_r2": filtering["reward_r2"],
             "reward_r2_symlog": filtering["reward_r2_symlog"],
+            "reward_r2_trained": trained["filtering"]["reward_r2"],
             **{f"reward_r2_open_loop_{h}": loop["reward_r2"][h - 1] for h in OPEN_LOOP_STEPS},
             "target_explained": filtering["target_explained"],
             "target_explained_open_loop_5": loop["target_explained"][4],
@@ -391,7 +403,8 @@ def run_probe(
     )  # fmt: skip
     replay.load(folder / "train")
     heldout = replay_episodes(folder / "heldout", count=10_000, pick="spread")
-    probe = _Probe(policy, replay, heldout, eval_frames, seed)
+    trained = replay_episodes(folder / "train", count=len(heldout), pick="spread")  # the same number, all kinds
+    probe = _Probe(policy, replay, heldout, trained, eval_frames, seed)
     result = {"config": dataclasses.asdict(config), "amp": policy.amp, "ae": None, "world_model": {}}
 
     def say(text: str) -> None:
@@ -497,6 +510,7 @@ def summarize_probe(result: dict, settle: int = 300) -> dict[str, dict[str, floa
             "target_variance": last["target_variance"],
             "embedding_bf16_steps": last["embedding_bf16_steps"],
             **{key: run["final"][key] for key in ("reward_r2", *(f"reward_r2_open_loop_{h}" for h in OPEN_LOOP_STEPS))},
+            "reward_r2_trained": run["final"].get("reward_r2_trained"),
             "seconds_per_wm_update": run["seconds_per_wm_update"],
         }
     return rows

@@ -114,6 +114,7 @@ def test_mwm_probe_frozen_and_training_start_alike_and_the_frozen_tokens_stay(re
             assert entry["mean_error"] + entry["residual"] == pytest.approx(entry["loss"])
         assert all(entry["kl"] >= 0 for entry in run["log"][1:])
         assert all(_finite(value) for value in run["final"].values())
+    assert all(_finite(run["final"]["reward_r2_trained"]) for run in (frozen, training))
     rows = summarize_probe(result, settle=4)
     assert set(rows) == {"frozen", "training"}
     assert rows["frozen"]["token_variance_start"] == ae[-1]["frame_variance"]
