@@ -95,8 +95,8 @@ def table(records: list[dict]) -> str:
         "| task | replay | variant | precision | world model on | token variance at start | KL after settling (min) | "
         "target explained | reward R² filtering | open loop "
         + " / ".join(map(str, OPEN_LOOP_STEPS))
-        + " | s / update |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        + " | reward R², trained-on episodes | s / update |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for record in sorted(records, key=lambda r: (r["task"], r.get("replay_kind", "mixed"), r["variant"], r["amp"])):
         for mode, row in record["summary"].items():

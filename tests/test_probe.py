@@ -159,6 +159,8 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     table = (tmp_path / "probe.md").read_text()
     assert "| reach | mixed | mwm-free-nats-1 | none | frozen |" in table
     assert "| reach | mixed | dreamerv2 | none | pixels |" in table
+    header, rule, *rows = [line for line in table.splitlines() if line.startswith("|")]
+    assert all(line.count("|") == header.count("|") for line in (rule, *rows))
     capsys.readouterr()
     representation_probe.main(args)  # every record exists: nothing trains
     assert capsys.readouterr().out.count("recorded; skipped") == 2
