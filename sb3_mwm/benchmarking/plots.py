@@ -23,7 +23,8 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     columns = min(5, len(tasks))
     rows = int(np.ceil(len(tasks) / columns))
     figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False)
-    styles = {"paper mwm": ("tab:blue", "--"), "paper dreamerv2": ("tab:orange", "--")}
+    # One colour per method in every plot (the aggregate's too), the paper's curves dashed.
+    styles = {"paper mwm": ("tab:green", "--"), "paper dreamerv2": ("tab:red", "--")}
     fixed = {"ours mwm": "tab:green", "ours dreamerv2": "tab:red"}  # ablation variants: the spare colours
     spare = itertools.cycle(["tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"])
     for label in sorted({f"ours {r['method']}" for r in results if r.get(metric)}):
@@ -52,6 +53,7 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
                 ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.15)
         ax.set_title(key_task(task) if task.startswith("metaworld_") else task, fontsize=9)
         ax.set_xlabel(f"env steps ({unit})", fontsize=8)
+        ax.set_ylabel("success rate" if metric == "success_rates" else "episode return", fontsize=8)
         if metric == "success_rates":
             ax.set_ylim(-0.05, 1.05)
         ax.tick_params(labelsize=7)
