@@ -14,13 +14,12 @@ imagined step). The measures: ``sb3_mwm/diagnostics.py``.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import time
 
 import torch
 
-from sb3_mwm.benchmarking import command_line, environment_record
+from sb3_mwm.benchmarking import provenance, write_record
 from sb3_mwm.diagnostics import load_run_model, replay_episodes, world_model_diagnostics
 
 
@@ -98,7 +97,7 @@ def main(argv=None) -> list[dict]:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     started = time.time()
-    provenance = environment_record("cpu", None)  # before this run rewrites its own (tracked) outputs
+    started_from = provenance("benchmarks/diagnose.py", argv)  # before this run rewrites its (tracked) outputs
     folders = [pathlib.Path(run) for run in args.runs]
     for folder in folders:
         if not (folder / "replay" / "meta.json").exists():
@@ -124,13 +123,12 @@ def main(argv=None) -> list[dict]:
     (out / "diagnostics.md").write_text("\n".join(lines) + "\n")
     plot(records, out / "diagnostics.png")
     record = {
-        "command": command_line("benchmarks/diagnose.py", argv),
-        **provenance,
+        **started_from,
         "threads": args.threads,
         "seconds": time.time() - started,
         "results": records,
     }
-    (out / "diagnostics.json").write_text(json.dumps(record, indent=1))
+    write_record(out / "diagnostics.json", record)
     print("\n".join(lines))
     print(f"Wrote {out / 'diagnostics.json'}, diagnostics.md and diagnostics.png")
     return records

@@ -10,11 +10,9 @@ agents reproduced the paper's effect, that share is the chance our 3-seed runs s
 from __future__ import annotations
 
 import argparse
-import json
-import pathlib
 import time
 
-from sb3_mwm.benchmarking import command_line, environment_record, load_reference, subsample_power, task_key
+from sb3_mwm.benchmarking import load_reference, provenance, subsample_power, task_key, write_record
 
 FAIR_TASKS = ["plate-slide-back", "button-press-wall", "plate-slide-side", "window-open"]
 
@@ -37,15 +35,8 @@ def main(argv=None) -> list[dict]:
     for r in results:
         print(f"| {r['step'] // 1000}K | {r['reference_value']:.2f} | {r['ahead']:.0%} | {r['behind']:.0%} |")
     if args.json:
-        path = pathlib.Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        record = {
-            "command": command_line("benchmarks/power.py", argv),
-            **environment_record("cpu", None),
-            "seconds": time.time() - started,
-            "results": results,
-        }
-        path.write_text(json.dumps(record, indent=1))
+        record = {**provenance("benchmarks/power.py", argv), "seconds": time.time() - started, "results": results}
+        write_record(args.json, record)
     return results
 
 

@@ -30,7 +30,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))  # ablations.py
 
 from ablations import VARIANTS, variant_overrides  # noqa: E402
 
-from sb3_mwm.benchmarking import command_line, environment_record  # noqa: E402
+from sb3_mwm.benchmarking import command_line, environment_record, write_record  # noqa: E402
 from sb3_mwm.common.precision import resolve_amp  # noqa: E402
 from sb3_mwm.probe import (  # noqa: E402
     OPEN_LOOP_STEPS,
@@ -188,7 +188,7 @@ def main(argv=None) -> None:
                     "summary": summarize_probe(result, args.settle),
                     "result": result,
                 }
-                path.write_text(json.dumps(record, indent=1))
+                write_record(path, record)
                 print(f"wrote {path}")
     print(write_table(out))
 

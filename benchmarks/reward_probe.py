@@ -16,14 +16,13 @@ on: this measures what the model can fit, not what it generalises to.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import time
 
 import numpy as np
 import torch
 
-from sb3_mwm.benchmarking import command_line, environment_record
+from sb3_mwm.benchmarking import provenance, write_record
 from sb3_mwm.common.buffers import SequenceReplayBuffer
 from sb3_mwm.common.config import parse_overrides
 from sb3_mwm.diagnostics import load_run_model, replay_episodes, world_model_diagnostics
@@ -72,7 +71,7 @@ def main(argv=None) -> dict:
         raise SystemExit(f"{folder} has no saved replay (replay/meta.json): run it with --keep-replay")
     torch.set_num_threads(args.threads)
     started = time.time()
-    provenance = environment_record("cpu", None)
+    started_from = provenance("benchmarks/reward_probe.py", argv)
     try:
         model = load_run_model(folder)
     except (FileNotFoundError, ValueError) as error:
@@ -117,8 +116,7 @@ def main(argv=None) -> dict:
             losses = []
             print(points[-1], flush=True)
     record = {
-        "command": command_line("benchmarks/reward_probe.py", argv),
-        **provenance,
+        **started_from,
         "run": folder.name,
         "run_policy_steps": int(model.num_timesteps),
         "changes": changes,
@@ -128,10 +126,7 @@ def main(argv=None) -> dict:
         "seconds": time.time() - started,
         "points": points,
     }
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=1))
-    print(f"Wrote {out}")
+    print(f"Wrote {write_record(args.out, record)}")
     return record
 
 

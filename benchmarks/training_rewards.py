@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import pathlib
 
-from sb3_mwm.benchmarking import command_line, environment_record, training_log
+from sb3_mwm.benchmarking import provenance, training_log, write_record
 from sb3_mwm.diagnostics import training_reward_stretches, world_model_loss_terms
 
 
@@ -75,7 +74,7 @@ def main(argv=None) -> dict[str, list[dict]]:
     parser.add_argument("--out", required=True, help="markdown table to write (and .json beside it)")
     parser.add_argument("--every", type=int, default=5000, help="policy steps a stretch")
     args = parser.parse_args(argv)
-    provenance = environment_record("cpu", None)
+    started_from = provenance("benchmarks/training_rewards.py", argv)
     runs, losses = {}, {}
     for folder in map(pathlib.Path, args.runs):
         log = folder / "training_log.csv"
@@ -102,13 +101,7 @@ def main(argv=None) -> dict[str, list[dict]]:
     lines += ["", "World-model loss terms over each run's last stretch (logged values, before their weights):", ""]
     lines += loss_table(losses)
     out.write_text("\n".join(lines) + "\n")
-    record = {
-        "command": command_line("benchmarks/training_rewards.py", argv),
-        **provenance,
-        "runs": runs,
-        "losses": losses,
-    }
-    out.with_suffix(".json").write_text(json.dumps(record, indent=1))
+    write_record(out.with_suffix(".json"), {**started_from, "runs": runs, "losses": losses})
     print("\n".join(lines))
     print(f"Wrote {out} and {out.with_suffix('.json')}")
     return runs

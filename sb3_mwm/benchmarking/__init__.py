@@ -37,8 +37,10 @@ from sb3_mwm.benchmarking.records import (
     command_line,
     environment_record,
     git_state,
+    provenance,
     read_result,
     training_log,
+    write_record,
 )
 from sb3_mwm.benchmarking.reference import (
     FINAL_POINTS,
@@ -90,6 +92,8 @@ from sb3_mwm.benchmarking.summaries import (
 )
 
 __all__ = [
+    "provenance",
+    "write_record",
     "paired_permutation_test",
     "paired_scores",
     "dmc_specs",

@@ -75,6 +75,21 @@ def command_line(script: str, argv: list[str] | None) -> str:
     return " ".join(["python", script, *(sys.argv[1:] if argv is None else argv)])
 
 
+def provenance(script: str, argv: list[str] | None, device: str = "cpu", preset: str | None = None, amp=None) -> dict:
+    """What every benchmark record starts with: the command that ran ``script`` and
+    :func:`environment_record` (take it before a script rewrites tracked outputs, so the dirty flag is the
+    checkout's as the script started)."""
+    return {"command": command_line(script, argv), **environment_record(device, preset, amp)}
+
+
+def write_record(path: str | os.PathLike, record: dict) -> pathlib.Path:
+    """Write a benchmark record as indented JSON, its folder made first; returns the path."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1))
+    return path
+
+
 def _write_json(path: pathlib.Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, indent=1))
