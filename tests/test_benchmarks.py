@@ -681,7 +681,7 @@ def test_throughput_matmul_shapes_and_products_flag(throughput):
 def test_cpu_probes_measure_each_candidate_against_what_runs(monkeypatch, tmp_path):
     """The probes run at the tiny preset's shapes: the alternatives compute the same values as what
     runs, and each is timed and recorded with the machine."""
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "probes"))
     import cpu_probes
 
     out = tmp_path / "probes.json"
@@ -694,7 +694,7 @@ def test_cpu_probes_measure_each_candidate_against_what_runs(monkeypatch, tmp_pa
     decoder = report["decoder"]
     assert set(decoder["iteration_seconds_median"]) == {"subpixel", "transposed"}
     assert all(len(v) == 2 for v in decoder["iteration_seconds"].values())
-    assert report["cpu_model"] and report["command"].startswith("python benchmarks/cpu_probes.py")
+    assert report["cpu_model"] and report["command"].startswith("python benchmarks/probes/cpu_probes.py")
 
 
 @pytest.fixture

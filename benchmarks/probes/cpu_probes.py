@@ -1,6 +1,6 @@
 """Candidate speed-ups of the `small` iteration on the CPU at hand, each measured against what runs now.
 
-    OMP_NUM_THREADS=1 python benchmarks/cpu_probes.py --preset small [--probes gemm attention deconv variants] \\
+    OMP_NUM_THREADS=1 python benchmarks/probes/cpu_probes.py --preset small [--probes gemm attention deconv variants] \\
         --json benchmarks/results/cpu_probes_skylake.json
 
 One thread, glibc's allocator tuned as in training (:func:`tune_cpu_malloc`). Each probe prints a table
@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
+sys.path.insert(0, str(pathlib.Path(__file__).parents[1]))
 import throughput  # noqa: E402  (the benchmark's synthetic replay and model builder)
 
 from sb3_mwm.benchmarking import command_line, environment_record  # noqa: E402
@@ -290,7 +290,7 @@ def main(argv=None) -> None:
     if "decoder" in args.probes:
         report["decoder"] = probe_decoder(args.preset, args.rounds)
     report.update(environment_record("cpu", args.preset, "none"))
-    report["command"] = command_line("benchmarks/cpu_probes.py", argv)
+    report["command"] = command_line("benchmarks/probes/cpu_probes.py", argv)
     throughput.write_report(args.json, report)
 
 
