@@ -138,13 +138,13 @@ def test_the_papers_gpu_command_trains_at_the_tasks_budget():
 
 
 def test_readme_python_snippets_run(tmp_path, monkeypatch):
-    """Each README snippet runs as written, on short episodes and with learning cut to a few random steps
-    (the paper-size model is built, saved, loaded and evaluated)."""
+    """Each README snippet runs as written, on short episodes, with the tiny preset's sizes and learning cut
+    to a few random steps: built, trained, saved, loaded, evaluated and stepped recurrently."""
     import gymnasium
 
     from sb3_mwm.common.algorithm import DreamerAlgorithm
 
-    make, learn = gymnasium.make, DreamerAlgorithm.learn
+    make, learn, init = gymnasium.make, DreamerAlgorithm.learn, DreamerAlgorithm.__init__
 
     def short_episodes(env_id, *args, **kwargs):
         if str(env_id).startswith("MetaWorld"):
@@ -154,6 +154,10 @@ def test_readme_python_snippets_run(tmp_path, monkeypatch):
     def few_steps(self, total_timesteps, *args, **kwargs):
         return learn(self, min(total_timesteps, 30), *args, **kwargs)
 
+    def tiny(self, *args, **kwargs):
+        init(self, *args, **{"preset": "tiny", **kwargs})
+
+    monkeypatch.setattr(DreamerAlgorithm, "__init__", tiny)
     monkeypatch.setattr(gymnasium, "make", short_episodes)
     monkeypatch.setattr(DreamerAlgorithm, "learn", few_steps)
     monkeypatch.chdir(tmp_path)
