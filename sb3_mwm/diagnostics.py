@@ -76,13 +76,17 @@ def replay_episodes(
     if pick == "last":
         chosen = bounds[-count:]
     else:
-        spread = np.linspace(0, len(bounds) - 1, min(count, len(bounds))).round().astype(int)
-        chosen = [bounds[i] for i in np.unique(spread)]
+        chosen = [bounds[i] for i in spread_indices(len(bounds), count)]
     episodes = []
     for start, end in chosen:
         rows = np.arange(start, end) % capacity
         episodes.append({name: np.asarray(array[rows, env]) for name, array in arrays.items()})
     return episodes
+
+
+def spread_indices(length: int, count: int) -> np.ndarray:
+    """Up to ``count`` distinct indices into ``length`` items, spread evenly from the first to the last."""
+    return np.unique(np.linspace(0, length - 1, min(count, length)).round().astype(int))
 
 
 def discounted_sums(reward: np.ndarray, gamma: float, length: int | None = None) -> np.ndarray:

@@ -37,9 +37,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from sb3_mwm.benchmarking.specs import algorithm_class
 from sb3_mwm.common.buffers import SequenceReplayBuffer, saved_replay_meta
 from sb3_mwm.common.config import get_config
-from sb3_mwm.diagnostics import replay_episodes, world_model_diagnostics
+from sb3_mwm.diagnostics import replay_episodes, spread_indices, world_model_diagnostics
 
 BF16_EPS = 2.0**-8
 """bf16's relative rounding step (8 bits of mantissa): the spacing of representable values near 1."""
@@ -232,25 +233,16 @@ def embedding_spread(embed: torch.Tensor) -> dict[str, float]:
 
 
 # --- the probe ---
-def _algorithm_class(algo: str):
-    from sb3_mwm import ALGORITHMS
-
-    if algo not in ALGORITHMS:
-        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
-    return ALGORITHMS[algo]
-
-
 def probe_config(algo: str, preset: str, overrides: dict | None = None):
     """The config ``algo`` trains with on ``preset`` with ``overrides``, as its constructor builds it."""
-    cls = _algorithm_class(algo)
+    cls = algorithm_class(algo)
     return get_config(preset, **{**cls.preset_defaults(preset), **(overrides or {})})
 
 
 def _frames(episodes: list[dict], count: int) -> torch.Tensor:
     """``count`` frames spread evenly over ``episodes``: (M, C, H, W) uint8."""
     stacked = np.concatenate([e["observation"] for e in episodes])
-    rows = np.unique(np.linspace(0, len(stacked) - 1, min(count, len(stacked))).round().astype(int))
-    return torch.as_tensor(stacked[rows])
+    return torch.as_tensor(stacked[spread_indices(len(stacked), count)])
 
 
 def _windows(episodes: list[dict], count: int, length: int) -> dict[str, torch.Tensor]:
@@ -258,7 +250,7 @@ def _windows(episodes: list[dict], count: int, length: int) -> dict[str, torch.T
     picks = [(i, start) for i, e in enumerate(episodes) for start in range(0, len(e["reward"]) - length + 1, length)]
     if not picks:
         raise ValueError(f"the held-out episodes are shorter than a world-model window ({length} steps)")
-    chosen = [picks[i] for i in np.unique(np.linspace(0, len(picks) - 1, min(count, len(picks))).round().astype(int))]
+    chosen = [picks[i] for i in spread_indices(len(picks), count)]
     batch = {
         name: torch.as_tensor(np.stack([episodes[i][name][s : s + length] for i, s in chosen]))
         for name in ("observation", "action", "reward")
@@ -390,7 +382,7 @@ def run_probe(
         raise ValueError(f"MWM's modes are 'frozen' and 'training', got {modes}")
     tune_cpu_malloc()
     config = probe_config(algo, preset, overrides)
-    cls = _algorithm_class(algo)
+    cls = algorithm_class(algo)
     policy_class = cls.policy_aliases[cls.default_policy]
     torch.manual_seed(seed)
     policy = policy_class(OBSERVATION_SPACE, ACTION_SPACE, config=config)

@@ -714,7 +714,7 @@ def test_gpu_check_refuses_a_machine_without_cuda(gpu_check, tmp_path, capsys):
 
 
 def test_gpu_check_runs_its_steps_on_the_cpu_and_records_them(gpu_check, tmp_path, capsys):
-    # What a GPU session runs in one call, here on the CPU: the short learn runs (the precision tests
+    # What a GPU machine runs in one call, here on the CPU: the short learn runs (the precision tests
     # and throughput.py have tests of their own), each in its own process, with carried wheels unpacked.
     wheels = tmp_path / "wheels"
     wheels.mkdir()
@@ -1034,7 +1034,7 @@ def test_collect_merges_the_segments_training_logs_and_copies_results(tmp_path):
 
 
 class _Killed(Exception):
-    """A session's end, at some moment of a checkpoint."""
+    """A machine shut down at some moment of a checkpoint."""
 
 
 class _TaggedModel:

@@ -127,7 +127,7 @@ def test_dreamerv2_probe_reads_pixels(replay):
     log = result["world_model"]["pixels"]["log"]
     # The pixel target's variance across frames is DreamerV2's ceiling: 0.5 x the summed pixel variance.
     assert log[0]["target_variance"] > 1.0 and log[-1]["kl"] >= 0
-    with pytest.raises(ValueError, match="algo must be one of"):
+    with pytest.raises(ValueError, match="Unknown algorithm 'ppo'"):
         run_probe(replay, "ppo", "tiny")
 
 

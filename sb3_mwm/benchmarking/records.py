@@ -83,10 +83,11 @@ def provenance(script: str, argv: list[str] | None, device: str = "cpu", preset:
 
 
 def write_record(path: str | os.PathLike, record: dict) -> pathlib.Path:
-    """Write a benchmark record as indented JSON, its folder made first; returns the path."""
+    """Write a benchmark record as indented JSON (atomically, as the runner's results), its folder made
+    first; returns the path."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=1))
+    _write_json(path, record)
     return path
 
 
