@@ -95,8 +95,9 @@ def table(records: list[dict]) -> str:
         "| task | replay | variant | precision | world model on | token variance at start | KL after settling (min) | "
         "target explained | reward R² filtering | open loop "
         + " / ".join(map(str, OPEN_LOOP_STEPS))
-        + " | reward R², trained-on episodes | s / update |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        + " | reward R², trained-on episodes | linear readout R²: embedding / latent | AE reward head R² "
+        "| s / update |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for record in sorted(records, key=lambda r: (r["task"], r.get("replay_kind", "mixed"), r["variant"], r["amp"])):
         for mode, row in record["summary"].items():
@@ -107,7 +108,8 @@ def table(records: list[dict]) -> str:
                 f"{mode} | "
                 f"{_cell(row['token_variance_start'], 3)} | {kl} | "
                 f"{row['explained']:.2f} | {row['reward_r2']:.2f} | {loop} | {_cell(row.get('reward_r2_trained'))} | "
-                f"{row['seconds_per_wm_update']:.2f} |"
+                f"{_cell(row.get('readout_r2_embedding'))} / {_cell(row.get('readout_r2_latent'))} | "
+                f"{_cell(row.get('ae_reward_r2'))} | {row['seconds_per_wm_update']:.2f} |"
             )
     return "\n".join(lines)
 
@@ -125,7 +127,10 @@ def write_table(out: pathlib.Path) -> str:
             f"Preset `{first['preset']}`; each world model {first['settings']['wm_updates']} updates on the same "
             f"replay; KL in nats a step averaged over the logs after {settle} updates; target explained: the share "
             "of the reconstruction target's variance across held-out frames that the decoder predicts while "
-            "filtering; reward R² on the held-out episodes (open loop: after 5 observed steps). Rebuild: "
+            "filtering; reward R² on the held-out episodes (open loop: after 5 observed steps); linear readout: a "
+            "ridge regression of the reward on the world model's embedding of a frame or on its posterior "
+            "feature, fit on the trained-on episodes and scored on the held-out ones; AE reward head: MWM's AE "
+            "predicting the reward from one unmasked held-out frame. Rebuild: "
             "`python benchmarks/representation_probe.py --table-only --out " + str(out) + "`; each row's "
             "command, config, CPU and commit are in `records/`.",
             "",

@@ -155,11 +155,14 @@ def world_model_diagnostics(
     horizon: int | None = None,
     stride: int = 5,
     seed: int = 0,
+    keep_features: bool = False,
 ) -> dict:
     """Filtering and open-loop measures of ``policy``'s world model on ``episodes`` (see the module docstring).
 
     ``horizon`` defaults to the policy's imagination horizon; windows of ``context + horizon`` steps start
-    every ``stride`` steps. Posterior and prior states are sampled, as in training, from ``seed``.
+    every ``stride`` steps. Posterior and prior states are sampled, as in training, from ``seed``. With
+    ``keep_features``, the result's ``features`` holds, per episode, the world model's embedding and
+    posterior feature of every step after the first (``(T - 1, E)``, ``(T - 1, F)``) and the reward there.
     """
     config = policy.config
     horizon = config.horizon if horizon is None else horizon
@@ -175,6 +178,7 @@ def world_model_diagnostics(
     filtering = {name: [] for name in ("reward", "pred_reward", "sse", "sst", "kl", "value", "return")}
     open_loop = {name: [] for name in ("reward", "pred_reward", "sse", "sst")}
     filtering_moments, open_loop_moments = _Moments(), _Moments()  # for the explained variance overall
+    kept = {"embedding": [], "latent": [], "reward": []}
     for episode in episodes:
         steps = len(episode["reward"])
         frames = torch.as_tensor(episode["observation"], device=device)[None]  # (1, T, C, H, W) uint8
@@ -204,6 +208,10 @@ def world_model_diagnostics(
         filtering["kl"].append(kl[0, 1:].cpu().numpy())
         filtering["value"].append(value[0, :valued].float().cpu().numpy())
         filtering["return"].append(returns[:valued])
+        if keep_features:
+            kept["embedding"].append(embed[0, 1:].float().cpu().numpy())
+            kept["latent"].append(feature[0, 1:].float().cpu().numpy())
+            kept["reward"].append(reward[1:])
 
         first = np.arange(0, steps - length + 1, stride)
         rows = torch.as_tensor(first[:, None] + np.arange(length), device=device)  # (W, L)
@@ -238,7 +246,7 @@ def world_model_diagnostics(
     loop = {name: np.concatenate(values) for name, values in open_loop.items()}  # (W, H) each
     weights = gamma ** np.arange(horizon)
     real_return, pred_return = loop["reward"] @ weights, loop["pred_reward"] @ weights
-    return {
+    out = {
         "episodes": len(episodes),
         "steps": int(sum(len(e["reward"]) for e in episodes)),
         "windows": int(len(loop["reward"])),
@@ -277,6 +285,9 @@ def world_model_diagnostics(
             "predicted_return": float(pred_return.mean()),
         },
     }
+    if keep_features:
+        out["features"] = kept
+    return out
 
 
 TRAINING_LOG_COLUMNS = ("time/total_timesteps", "time/episodes", "rollout/ep_rew_mean", "rollout/ep_len_mean")

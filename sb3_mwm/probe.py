@@ -40,7 +40,7 @@ from gymnasium import spaces
 from sb3_mwm.benchmarking.specs import algorithm_class
 from sb3_mwm.common.buffers import SequenceReplayBuffer, saved_replay_meta
 from sb3_mwm.common.config import get_config
-from sb3_mwm.diagnostics import replay_episodes, spread_indices, world_model_diagnostics
+from sb3_mwm.diagnostics import _r2, replay_episodes, spread_indices, world_model_diagnostics
 
 BF16_EPS = 2.0**-8
 """bf16's relative rounding step (8 bits of mantissa): the spacing of representable values near 1."""
@@ -232,6 +232,53 @@ def embedding_spread(embed: torch.Tensor) -> dict[str, float]:
     return {"spread": spread, "bf16_steps": spread / (magnitude * BF16_EPS) if magnitude > 0 else float("nan")}
 
 
+RIDGES = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
+"""Ridge strengths :func:`linear_readout` chooses from (per sample, on standardised features)."""
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> tuple[np.ndarray, float]:
+    gram = x.T @ x + ridge * len(x) * np.eye(x.shape[1])
+    weights = np.linalg.solve(gram, x.T @ (y - y.mean()))
+    return weights, float(y.mean())
+
+
+def linear_readout(
+    train: list[tuple[np.ndarray, np.ndarray]], test: list[tuple[np.ndarray, np.ndarray]]
+) -> dict[str, float]:
+    """How much of the reward a linear map can read from a representation, on episodes it was not fit on.
+
+    ``train`` and ``test`` are per-episode ``((T, F) features, (T,) reward)`` pairs. A ridge regression on
+    features standardised with the training episodes' statistics, fit with every fourth training episode
+    (at least one) held back to choose its strength from :data:`RIDGES`, refit on all of them and scored on ``test``:
+    ``r2`` (held out) and ``r2_train`` (in sample). Where the representation carries the reward in a form
+    that holds across episodes, ``r2`` is high even when a learned reward head overfits; where it does not,
+    no head on top of it can generalise.
+    """
+    if len(train) < 2 or not test:
+        raise ValueError(f"a linear readout needs at least 2 training episodes and 1 test episode, got {len(train)}")
+
+    def stack(pairs):
+        return np.concatenate([f for f, _ in pairs]).astype(np.float64), np.concatenate([r for _, r in pairs])
+
+    x, y = stack(train)
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    held = np.arange(len(train)) % 4 == min(3, len(train) - 1)  # every fourth, at least one
+    fit_x, fit_y = stack([pair for pair, h in zip(train, held) if not h])
+    val_x, val_y = stack([pair for pair, h in zip(train, held) if h])
+    scores = {}
+    for ridge in RIDGES:
+        weights, bias = _ridge((fit_x - mean) / std, fit_y, ridge)
+        scores[ridge] = _r2((val_x - mean) / std @ weights + bias, val_y)
+    best = max(scores, key=lambda k: -np.inf if np.isnan(scores[k]) else scores[k])
+    weights, bias = _ridge((x - mean) / std, y, best)
+    test_x, test_y = stack(test)
+    return {
+        "r2": _r2((test_x - mean) / std @ weights + bias, test_y),
+        "r2_train": _r2((x - mean) / std @ weights + bias, y),
+        "ridge": best,
+    }
+
+
 # --- the probe ---
 def probe_config(algo: str, preset: str, overrides: dict | None = None):
     """The config ``algo`` trains with on ``preset`` with ``overrides``, as its constructor builds it."""
@@ -323,13 +370,23 @@ class _Probe:
 
     def diagnostics(self) -> dict:
         """World-model fit on the held-out episodes: KL, reward R² filtering and open loop, target explained;
-        and the reward R² while filtering on as many of the trained-on episodes (``reward_r2_trained``: far
-        above the held-out one, the reward head learned those episodes rather than the task)."""
+        the reward R² while filtering on as many of the trained-on episodes (``reward_r2_trained``: far
+        above the held-out one, the reward head learned those episodes rather than the task); MWM's AE
+        reward head on held-out single frames (``ae_reward_r2``); and :func:`linear_readout`'s held-out R²
+        of the reward from the world model's embedding of a frame (``readout_r2_embedding``) and from its
+        posterior feature (``readout_r2_latent``), fit on the trained-on episodes."""
         self.policy.set_training_mode(False)
-        result = world_model_diagnostics(self.policy, self.heldout, context=5, horizon=15, stride=10, seed=self.seed)
-        trained = world_model_diagnostics(self.policy, self.trained, context=5, horizon=15, stride=10, seed=self.seed)
+        options = {"context": 5, "horizon": 15, "stride": 10, "seed": self.seed, "keep_features": True}
+        result = world_model_diagnostics(self.policy, self.heldout, **options)
+        trained = world_model_diagnostics(self.policy, self.trained, **options)
         self.policy.set_training_mode(True)
         filtering, loop = result["filtering"], result["open_loop"]
+        readout = {}
+        for name in ("embedding", "latent"):
+            pairs = [list(zip(run["features"][name], run["features"]["reward"])) for run in (trained, result)]
+            fit = linear_readout(*pairs)
+            readout.update({f"readout_r2_{name}": fit["r2"], f"readout_r2_{name}_trained": fit["r2_train"]})
+        ae = result["autoencoder"] or {}
         return {
             "kl": filtering["kl"],
             "reward_r2": filtering["reward_r2"],
@@ -338,6 +395,9 @@ class _Probe:
             **{f"reward_r2_open_loop_{h}": loop["reward_r2"][h - 1] for h in OPEN_LOOP_STEPS},
             "target_explained": filtering["target_explained"],
             "target_explained_open_loop_5": loop["target_explained"][4],
+            "ae_reward_r2": ae.get("reward_r2_unmasked"),
+            "ae_reward_r2_masked": ae.get("reward_r2_masked"),
+            **readout,
             "windows": result["windows"],
         }
 
@@ -502,7 +562,10 @@ def summarize_probe(result: dict, settle: int = 300) -> dict[str, dict[str, floa
             "target_variance": last["target_variance"],
             "embedding_bf16_steps": last["embedding_bf16_steps"],
             **{key: run["final"][key] for key in ("reward_r2", *(f"reward_r2_open_loop_{h}" for h in OPEN_LOOP_STEPS))},
-            "reward_r2_trained": run["final"].get("reward_r2_trained"),
+            **{
+                key: run["final"].get(key)
+                for key in ("reward_r2_trained", "ae_reward_r2", "readout_r2_embedding", "readout_r2_latent")
+            },
             "seconds_per_wm_update": run["seconds_per_wm_update"],
         }
     return rows

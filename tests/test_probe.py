@@ -12,6 +12,7 @@ from sb3_mwm.probe import (
     ProbeReplaySpec,
     build_probe_replay,
     embedding_spread,
+    linear_readout,
     loss_split,
     run_probe,
     summarize_probe,
@@ -66,6 +67,30 @@ def test_token_statistics_count_only_what_varies_across_frames():
     )
 
 
+def test_linear_readout_scores_what_holds_across_episodes():
+    rng = np.random.default_rng(0)
+    weights = rng.normal(size=6)
+
+    def episodes(count, carries=True):
+        out = []
+        for _ in range(count):
+            features = rng.normal(size=(50, 6))
+            reward = features @ weights + 0.1 * rng.normal(size=50)
+            out.append((features, reward if carries else rng.normal(size=50)))
+        return out
+
+    linear = linear_readout(episodes(6), episodes(3))
+    assert linear["r2"] > 0.95 and linear["r2_train"] > 0.95
+    # Features that say nothing about the reward: fit in sample a little, nothing held out.
+    noise = linear_readout(episodes(6, carries=False), episodes(3, carries=False))
+    assert noise["r2"] < 0.1 and noise["r2_train"] > noise["r2"]
+    # An episode-specific offset a head could memorise is not a readout that holds: the held-out R² is low.
+    offsets = [(np.eye(6)[[i] * 50], np.full(50, float(i))) for i in range(6)]
+    assert linear_readout(offsets[:4], offsets[4:])["r2"] < 0.5
+    with pytest.raises(ValueError, match="at least 2 training episodes"):
+        linear_readout(episodes(1), episodes(1))
+
+
 @pytest.fixture(scope="module")
 def replay(tmp_path_factory):
     return build_probe_replay(SPEC, tmp_path_factory.mktemp("cache"), verbose=False)
@@ -115,6 +140,8 @@ def test_mwm_probe_frozen_and_training_start_alike_and_the_frozen_tokens_stay(re
         assert all(entry["kl"] >= 0 for entry in run["log"][1:])
         assert all(_finite(value) for value in run["final"].values())
     assert all(_finite(run["final"]["reward_r2_trained"]) for run in (frozen, training))
+    for key in ("ae_reward_r2", "readout_r2_embedding", "readout_r2_latent"):
+        assert frozen["final"][key] is not None and np.isfinite(frozen["final"][key])
     rows = summarize_probe(result, settle=4)
     assert set(rows) == {"frozen", "training"}
     assert rows["frozen"]["token_variance_start"] == ae[-1]["frame_variance"]
@@ -127,6 +154,8 @@ def test_dreamerv2_probe_reads_pixels(replay):
     log = result["world_model"]["pixels"]["log"]
     # The pixel target's variance across frames is DreamerV2's ceiling: 0.5 x the summed pixel variance.
     assert log[0]["target_variance"] > 1.0 and log[-1]["kl"] >= 0
+    final = result["world_model"]["pixels"]["final"]
+    assert final["ae_reward_r2"] is None and np.isfinite(final["readout_r2_latent"])
     with pytest.raises(ValueError, match="Unknown algorithm 'ppo'"):
         run_probe(replay, "ppo", "tiny")
 
