@@ -10,24 +10,20 @@ import argparse
 import numpy as np
 from gymnasium import spaces
 
-from sb3_mwm.common.config import get_config
+from sb3_mwm import ALGORITHMS
+from sb3_mwm.benchmarking import algorithm_policy
 from sb3_mwm.common.utils import format_parameter_counts, parameter_counts
-from sb3_mwm.dreamerv2.dreamerv2 import DREAMERV2_OVERRIDES
-from sb3_mwm.dreamerv2.policies import DreamerV2Policy
-from sb3_mwm.mwm.policies import MWMPolicy
-
-POLICIES = {"mwm": (MWMPolicy, {}), "dreamerv2": (DreamerV2Policy, DREAMERV2_OVERRIDES)}
 
 
-def main() -> None:
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="metaworld")
     parser.add_argument("--action-dim", type=int, default=4)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     observation_space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
     action_space = spaces.Box(-1, 1, (args.action_dim,), np.float32)
-    for name, (policy_class, overrides) in POLICIES.items():
-        policy = policy_class(observation_space, action_space, config=get_config(args.preset, **overrides))
+    for name in ALGORITHMS:
+        policy = algorithm_policy(name, observation_space, action_space, args.preset)
         print(f"{name} ({args.preset} preset, {args.action_dim}-d actions)")
         print(format_parameter_counts(parameter_counts(policy)))
 

@@ -37,9 +37,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from sb3_mwm.benchmarking.specs import algorithm_class
+from sb3_mwm.benchmarking.specs import algorithm_policy
 from sb3_mwm.common.buffers import SequenceReplayBuffer, saved_replay_meta
-from sb3_mwm.common.config import get_config
 from sb3_mwm.diagnostics import _r2, replay_episodes, spread_indices, world_model_diagnostics
 
 BF16_EPS = 2.0**-8
@@ -280,12 +279,6 @@ def linear_readout(
 
 
 # --- the probe ---
-def probe_config(algo: str, preset: str, overrides: dict | None = None):
-    """The config ``algo`` trains with on ``preset`` with ``overrides``, as its constructor builds it."""
-    cls = algorithm_class(algo)
-    return get_config(preset, **{**cls.preset_defaults(preset), **(overrides or {})})
-
-
 def _frames(episodes: list[dict], count: int) -> torch.Tensor:
     """``count`` frames spread evenly over ``episodes``: (M, C, H, W) uint8."""
     stacked = np.concatenate([e["observation"] for e in episodes])
@@ -441,11 +434,9 @@ def run_probe(
     if algo == "mwm" and (unknown or not modes):
         raise ValueError(f"MWM's modes are 'frozen' and 'training', got {modes}")
     tune_cpu_malloc()
-    config = probe_config(algo, preset, overrides)
-    cls = algorithm_class(algo)
-    policy_class = cls.policy_aliases[cls.default_policy]
     torch.manual_seed(seed)
-    policy = policy_class(OBSERVATION_SPACE, ACTION_SPACE, config=config)
+    policy = algorithm_policy(algo, OBSERVATION_SPACE, ACTION_SPACE, preset, overrides)
+    config = policy.config
     policy.set_training_mode(True)
     folder = pathlib.Path(replay_folder)
     meta = saved_replay_meta(folder / "train")

@@ -52,3 +52,30 @@ def test_git_state_counts_untracked_files_in_the_package_and_benchmarks(monkeypa
     assert records.git_state() == ("abc123", True)
     outputs["ls-files"], outputs["status"] = "", " M sb3_mwm/probe.py\n"
     assert records.git_state() == ("abc123", True)
+
+
+def test_one_registry_maps_algorithm_names_to_classes():
+    """Only ``sb3_mwm.ALGORITHMS`` maps ``"mwm"`` and ``"dreamerv2"`` to classes; everything else looks there."""
+    found = []
+    for path in [*PACKAGE.rglob("*.py"), *(ROOT / "benchmarks").rglob("*.py")]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.Dict):
+                continue
+            keys = {k.value for k in node.keys if isinstance(k, ast.Constant)}
+            values = [v.elts[0] if isinstance(v, ast.Tuple) and v.elts else v for v in node.values]
+            if {"mwm", "dreamerv2"} <= keys and any(isinstance(v, ast.Name) and v.id[0].isupper() for v in values):
+                found.append(str(path.relative_to(ROOT)))
+    assert found == ["sb3_mwm/__init__.py"]
+
+
+def test_param_count_prints_every_registered_algorithm(capsys):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import param_count
+
+    from sb3_mwm import ALGORITHMS
+
+    param_count.main(["--preset", "tiny"])
+    out = capsys.readouterr().out
+    assert all(f"{name} (tiny preset, 4-d actions)" in out for name in ALGORITHMS)

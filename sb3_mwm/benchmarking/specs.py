@@ -86,6 +86,16 @@ def algorithm_class(algo: str):
     return ALGORITHMS[algo]
 
 
+def algorithm_policy(algo: str, observation_space, action_space, preset: str, overrides: dict | None = None):
+    """A fresh policy of ``algo`` with the config it trains with on ``preset`` (its own settings over the
+    preset's, ``overrides`` over both), without an algorithm or an env: for probes and parameter counts."""
+    from sb3_mwm.common.config import get_config
+
+    cls = algorithm_class(algo)
+    config = get_config(preset, **{**cls.preset_defaults(preset), **(overrides or {})})
+    return cls.policy_aliases[cls.default_policy](observation_space, action_space, config=config)
+
+
 def check_overrides(algo: str, preset: str | None, env_id: str, overrides: dict) -> None:
     """Raise ``ValueError`` naming the problem if ``overrides`` (a run's ``--config``) hold a name that is neither a
     config field nor an argument of the algorithm, or a value the config rejects: a script checks its runs with this
