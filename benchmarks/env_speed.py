@@ -9,7 +9,6 @@ process). Prints a table and writes env_speed.json with the command, versions, C
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import pathlib
 import time
@@ -55,14 +54,10 @@ def main() -> None:
                 rate = pool.apply(_worker, ((env_id, fast, args.steps),))
             rows.append({"env": env_id, "visuals": "fast" if fast else "default", "policy_steps_per_s": round(rate, 1)})
             print(f"{env_id:<20} {rows[-1]['visuals']:<8} {rate:7.1f} policy steps/s")
-    from sb3_mwm.benchmarking import command_line, environment_record
+    from sb3_mwm.benchmarking import provenance, write_record
 
-    meta = {"command": command_line("benchmarks/env_speed.py", None), "steps": args.steps}
-    meta.update(environment_record("cpu", None))
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "env_speed.json").write_text(json.dumps({"results": rows, **meta}, indent=2))
-    print(f"Wrote {out / 'env_speed.json'}")
+    record = {**provenance("benchmarks/env_speed.py", None), "steps": args.steps, "results": rows}
+    print(f"Wrote {write_record(pathlib.Path(args.out) / 'env_speed.json', record)}")
 
 
 if __name__ == "__main__":

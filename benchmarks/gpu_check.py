@@ -31,7 +31,6 @@ CUDA-graph run left out, and bf16 too where the CPU has no native bf16).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import signal
@@ -137,7 +136,7 @@ def main(argv=None) -> int:
     env = _environment(pathlib.Path(args.wheels), pathlib.Path(args.site))
     env["SB3_MWM_TEST_DEVICE"] = args.device
     sys.path[:0] = env["PYTHONPATH"].split(os.pathsep)  # this process too imports the package (and its wheels)
-    from sb3_mwm.benchmarking import environment_record
+    from sb3_mwm.benchmarking import provenance, write_record
     from sb3_mwm.common.precision import native_bf16
 
     python = sys.executable
@@ -169,7 +168,11 @@ def main(argv=None) -> int:
             1.0,
         ),
     ]
-    record = {"steps": [], "budget_s": args.budget_s, **environment_record(args.device, args.preset)}
+    record = {
+        **provenance("benchmarks/gpu_check.py", argv, args.device, args.preset),
+        "steps": [],
+        "budget_s": args.budget_s,
+    }
     if cuda:
         record["cuda"] = {"torch_cuda": torch.version.cuda, "capability": list(torch.cuda.get_device_capability())}
     deadline = time.perf_counter() + args.budget_s
@@ -181,7 +184,7 @@ def main(argv=None) -> int:
             record["steps"].append({"name": name, "status": "not run: the budget was spent", "seconds": 0.0})
         else:
             record["steps"].append(_step(name, command, min(cap * args.budget_s, left), env))
-        (out / "gpu_check.json").write_text(json.dumps(record, indent=1))
+        write_record(out / "gpu_check.json", record)
     results = record["steps"]
     print(f"\n{'step':<22} {'status':<28} seconds")
     for result in results:

@@ -14,14 +14,13 @@ probe.json (with versions) and, for the MLP, probe_curves.png to --out.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_mwm.benchmarking import environment_record
+from sb3_mwm.benchmarking import provenance, write_record
 from sb3_mwm.envs import metaworld_env_id
 from sb3_mwm.loading import load_model
 
@@ -102,6 +101,7 @@ def main(argv=None) -> None:
     env.close()
     if not hasattr(model.policy, "autoencoder"):
         raise SystemExit("The probe needs an MWM model (it reads the autoencoder's features)")
+    started = provenance("benchmarks/probe_states.py", argv, str(model.device), model.config.preset)
     rows, curves = [], {}
     for index, task in enumerate(args.tasks):
         images, states = collect(task, args.frames, args.seed + index, args.episode_length, args.fast_render)
@@ -141,12 +141,12 @@ def main(argv=None) -> None:
     ]
     (out / "probe.md").write_text("\n".join(table) + "\n")
     record = {
+        **started,
         "model": args.model,
         "rows": rows,
         "curves": curves,
-        **environment_record(str(model.device), model.config.preset),
     }
-    (out / "probe.json").write_text(json.dumps(record, indent=1))
+    write_record(out / "probe.json", record)
     if curves:
         import matplotlib
 

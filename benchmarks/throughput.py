@@ -17,9 +17,7 @@ rest (:func:`product_breakdown`).
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import pathlib
 import resource
 import statistics
 import time
@@ -32,7 +30,7 @@ from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode, bmm_flop, flop_registry, register_flop_formula, sdpa_flop_count
 
 from sb3_mwm import ALGORITHMS
-from sb3_mwm.benchmarking import command_line, environment_record
+from sb3_mwm.benchmarking import command_line, environment_record, write_record
 from sb3_mwm.common.policies import AMP_DTYPES, COMPILE_MODES
 
 
@@ -427,9 +425,7 @@ def _print_table(report: dict, args) -> None:
 def write_report(path: str | None, report: dict) -> None:
     """The report as JSON at ``path`` (its folder made), if a path was given."""
     if path:
-        pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-        pathlib.Path(path).write_text(json.dumps(report, indent=1))
-        print(f"Wrote {path}")
+        print(f"Wrote {write_record(path, report)}")
 
 
 def main(argv=None) -> None:
