@@ -123,6 +123,18 @@ def test_curves_legend_names_every_method_of_every_panel(tmp_path):
     assert (tmp_path / "curves.png").stat().st_size > 10_000
 
 
+def test_a_run_in_progress_does_not_cut_its_methods_curve_back():
+    from sb3_mwm.benchmarking.plots import method_curve
+
+    finished = ([10_000, 30_000, 50_000], [0.0, 0.4, 0.8])
+    running = ([10_000], [0.2])
+    curve = method_curve([finished, running])
+    assert curve["steps"].tolist() == [10_000, 30_000, 50_000]  # every point the finished run reached
+    assert curve["runs"].tolist() == [2, 1, 1]
+    assert curve["mean"].tolist() == pytest.approx([0.1, 0.4, 0.8])
+    assert curve["low"].tolist() == [0.0, 0.4, 0.8] and curve["high"].tolist() == [0.2, 0.4, 0.8]
+
+
 def test_summary_only_tabulates_the_results_already_there(tmp_path, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     import metaworld50

@@ -10,8 +10,28 @@ import numpy as np
 from sb3_mwm.benchmarking.reference import clip_reference, key_task, task_last_steps
 
 
+def method_curve(runs: list[tuple[list[int], list[float]]]) -> dict[str, np.ndarray]:
+    """One method's curve on one task from its runs' ``(steps, values)``: at every step any run reached, the
+    mean, min and max over the runs that reached it and how many did (``runs``). A run still in progress
+    does not cut its method's curve back to where it is; the plot marks the steps not every run reached."""
+    by_step: dict[int, list[float]] = defaultdict(list)
+    for steps, values in runs:
+        for step, value in zip(steps, values):
+            by_step[step].append(value)
+    steps = np.array(sorted(by_step))
+    values = [np.asarray(by_step[step], dtype=float) for step in steps]
+    return {
+        "steps": steps,
+        "mean": np.array([v.mean() for v in values]),
+        "low": np.array([v.min() for v in values]),
+        "high": np.array([v.max() for v in values]),
+        "runs": np.array([len(v) for v in values]),
+    }
+
+
 def plot_curves(results: list[dict], reference: list[dict], path, metric: str = "success_rates") -> list[str]:
-    """One panel per task: our mean curve with the seeds' spread over the paper's MWM and DreamerV2.
+    """One panel per task: our mean curve with the seeds' spread over the paper's MWM and DreamerV2; past
+    the last step every run of a method reached, its curve (the mean of the runs that got there) is dotted.
 
     Returns the legend's labels: every curve drawn in any panel, each with one colour in all panels."""
     import matplotlib
@@ -35,6 +55,7 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     # Thousands for CPU-length runs (a 50K-step run reads 10-50 K, not 0.01-0.05 M).
     longest = max((step for r in results for step in r.get("steps", [])), default=0)
     scale, unit = (1e3, "K") if longest <= 200_000 else (1e6, "M")
+    partial = False  # a dotted stretch drawn anywhere: the legend says what it means
     for ax, task in zip(axes.flat, tasks):
         curves = defaultdict(list)
         for r in results:
@@ -44,13 +65,16 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
             if r["task"] == task and r["steps"]:
                 curves[f"paper {r['method']}"].append((r["steps"], r[metric]))
         for label, runs in sorted(curves.items()):
-            length = min(len(s) for s, _ in runs)
-            steps = np.asarray(runs[0][0][:length]) / scale
-            values = np.array([v[:length] for _, v in runs])
+            curve = method_curve(runs)
+            steps, complete = curve["steps"] / scale, int((curve["runs"] == len(runs)).sum())
             color, style = styles[label]
-            ax.plot(steps, values.mean(0), style, color=color, label=label, linewidth=1.5)
+            ax.plot(steps[:complete], curve["mean"][:complete], style, color=color, label=label, linewidth=1.5)
+            if complete < len(steps):  # from the last step every run reached on: fewer runs, dotted
+                tail = slice(max(complete - 1, 0), None)
+                ax.plot(steps[tail], curve["mean"][tail], ":", color=color, linewidth=1.5)
+                partial = True
             if len(runs) > 1:
-                ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.15)
+                ax.fill_between(steps, curve["low"], curve["high"], color=color, alpha=0.15)
         ax.set_title(key_task(task) if task.startswith("metaworld_") else task, fontsize=9)
         ax.set_xlabel(f"env steps ({unit})", fontsize=8)
         ax.set_ylabel("success rate" if metric == "success_rates" else "episode return", fontsize=8)
@@ -63,6 +87,8 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
     for ax in axes.flat:
         for handle, label in zip(*ax.get_legend_handles_labels()):
             legend.setdefault(label, handle)
+    if partial:
+        legend["dotted: not every run there yet"] = matplotlib.lines.Line2D([], [], color="black", linestyle=":")
     labels = sorted(legend)
     figure.tight_layout()
     handles = [legend[label] for label in labels]
