@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import pathlib
 import resource
 import statistics
+import sys
 import time
 from collections import defaultdict
 
@@ -29,8 +31,12 @@ import torch
 from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode, bmm_flop, flop_registry, register_flop_formula, sdpa_flop_count
 
-from sb3_mwm import ALGORITHMS
-from sb3_mwm.benchmarking import command_line, environment_record, write_record
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))  # ablations.py, beside this script
+
+from ablations import VARIANTS, variant_overrides  # noqa: E402
+
+from sb3_mwm import ALGORITHMS  # noqa: E402
+from sb3_mwm.benchmarking import command_line, environment_record, write_record  # noqa: E402
 from sb3_mwm.common.policies import AMP_DTYPES, COMPILE_MODES
 
 
@@ -165,10 +171,11 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def build(algo: str, amp: str, args):
-    """A paper-size (or ``--preset``) agent with a replay of synthetic episodes, ready to train."""
-    algorithm = ALGORITHMS[algo]
-    overrides = {"amp": amp}
+def build(name: str, amp: str, args):
+    """A paper-size (or ``--preset``) agent with a replay of synthetic episodes, ready to train: ``name`` is
+    an algorithm or one of ``benchmarks/ablations.py``'s variants (its config changes applied)."""
+    algorithm = ALGORITHMS[VARIANTS[name][0]]
+    overrides = {**variant_overrides(name, args.preset, {}), "amp": amp}
     if args.compile:
         overrides.update(compile=True, compile_mode=args.compile_mode)
     model = algorithm(
@@ -407,13 +414,14 @@ def _report(results: dict[str, dict], amp: str, args) -> dict:
 def _print_table(report: dict, args) -> None:
     amp = report["amp"]
     columns = ["iter ms", "ae ms", "wm ms", "ac ms", "TFLOP", "GFLOP/s", "of ceil", "MB", "warm-up"]
-    print(f"{amp:<10} " + " ".join(f"{c:>9}" for c in columns))
+    width = max(10, *(len(algo) for algo in args.algos))
+    print(f"{amp:<{width}} " + " ".join(f"{c:>9}" for c in columns))
     for algo in args.algos:
         r = report[algo]
         values = [r["iteration_ms"], r["ae_ms"], r["wm_ms"], r["ac_ms"]]
         extra = [f"{r['tflop_per_iteration']:9.2f}", f"{r['achieved_gflops']:9.0f}", f"{r['fraction_of_ceiling']:9.2f}"]
         extra += [f"{r['peak_mem_mb']:9.0f}", f"{r['warmup_iterations']:9d}"]
-        print(f"{algo:<10} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra))
+        print(f"{algo:<{width}} " + " ".join(f"{v:9.0f}" for v in values) + " " + " ".join(extra))
     print(f"matmul ceiling ({amp if amp != 'none' else 'fp32'}): {report['matmul_gflops']:.0f} GFLOP/s")
     if "mwm_over_dreamerv2" in report:
         print(f"MWM / DreamerV2 iteration time: {report['mwm_over_dreamerv2']:.2f} (paper: 1.57)")
@@ -430,7 +438,13 @@ def write_report(path: str | None, report: dict) -> None:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--algos", nargs="+", default=["mwm", "dreamerv2"], choices=["mwm", "dreamerv2"])
+    parser.add_argument(
+        "--algos",
+        nargs="+",
+        default=["mwm", "dreamerv2"],
+        choices=sorted(VARIANTS),
+        help="algorithms or benchmarks/ablations.py variants (e.g. mwm mwm-paper-ratios), timed in turn",
+    )
     parser.add_argument("--preset", default="metaworld")
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1, help="warm-up rounds (one iteration per model) at least")

@@ -63,6 +63,19 @@ def test_throughput_benchmark_writes_its_table_and_json(throughput, tmp_path, ca
     assert "MWM / DreamerV2 iteration time" in capsys.readouterr().out
 
 
+def test_throughput_times_an_ablation_variant_beside_its_algorithm(throughput, tmp_path):
+    out = tmp_path / "throughput.json"
+    throughput.main(
+        ["--algos", "mwm", "mwm-ae-batch-x4", "--preset", "tiny", "--iterations", "1", "--episodes", "2"]
+        + ["--episode-length", "40", "--ceiling-size", "256", "--json", str(out)]
+    )
+    report = json.loads(out.read_text())
+    assert set(report) >= {"mwm", "mwm-ae-batch-x4"} and "mwm_over_dreamerv2" not in report
+    # Four times the AE's frames an update: more of the AE's products, the world model's unchanged.
+    flops = {name: report[name]["tflop_per_iteration"] for name in ("mwm", "mwm-ae-batch-x4")}
+    assert flops["mwm-ae-batch-x4"] > 1.2 * flops["mwm"]
+
+
 def test_throughput_benchmark_compares_precisions_in_one_process(throughput, tmp_path, capsys):
     out = tmp_path / "throughput.json"
     throughput.main(
