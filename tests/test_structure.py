@@ -52,6 +52,22 @@ def test_git_state_counts_untracked_files_in_the_package_and_benchmarks(monkeypa
     assert records.git_state() == ("abc123", True)
     outputs["ls-files"], outputs["status"] = "", " M sb3_mwm/probe.py\n"
     assert records.git_state() == ("abc123", True)
+    # Results, written or removed, change nothing that runs.
+    outputs["status"] = " D benchmarks/results/representation_probe/records/a.json\n"
+    outputs["ls-files"] = "benchmarks/results/representation_probe/records/b.json\n"
+    assert records.git_state() == ("abc123", False)
+    outputs["status"] = "R  benchmarks/results/old.py -> benchmarks/new.py\n"
+    assert records.git_state() == ("abc123", True)
+
+
+def test_git_state_reads_this_checkout():
+    from sb3_mwm.benchmarking.records import git_state
+
+    commit, dirty = git_state()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT)
+    if head.returncode != 0:
+        return  # not a git checkout (an installed copy)
+    assert commit == head.stdout.strip() and isinstance(dirty, bool)
 
 
 def test_one_registry_maps_algorithm_names_to_classes():

@@ -45,9 +45,13 @@ def environment_record(device: str, preset: str | None, amp: str | None = None) 
     }
 
 
+RESULTS_FOLDER = "benchmarks/results/"
+"""Where the benchmarks' results live: files there, tracked or not, do not make a checkout dirty."""
+
+
 def git_state() -> tuple[str | None, bool | None]:
-    """(commit, whether tracked files have uncommitted changes or the package or ``benchmarks/`` has untracked
-    files) of the checkout this package runs from;
+    """(commit, whether tracked files outside :data:`RESULTS_FOLDER` have uncommitted changes or the package or
+    ``benchmarks/`` has untracked files outside it) of the checkout this package runs from;
     ``(None, None)`` outside a git checkout (an installed wheel)."""
     here = pathlib.Path(__file__).parent
     # Untracked (not ignored) files in the package or the benchmark scripts change what runs as much as edits do.
@@ -63,10 +67,13 @@ def git_state() -> tuple[str | None, bool | None]:
     if commit is None:
         return None, None
     status = git("status", "--porcelain", "--untracked-files=no")
-    untracked = git("ls-files", "--others", "--exclude-standard", "--", ":/sb3_mwm", ":/benchmarks")
+    untracked = git("ls-files", "--others", "--exclude-standard", "--full-name", "--", ":/sb3_mwm", ":/benchmarks")
     if status is None or untracked is None:
         return commit, None
-    return commit, bool(status.strip() or untracked.strip())
+    # Paths from the repository's root; results (records, tables, plots) change nothing that runs.
+    changed = [line[3:].split(" -> ")[-1] for line in status.splitlines() if line.strip()]
+    changed += [line for line in untracked.splitlines() if line.strip()]
+    return commit, any(not path.startswith(RESULTS_FOLDER) for path in changed)
 
 
 def command_line(script: str, argv: list[str] | None) -> str:
