@@ -256,26 +256,24 @@ def linear_readout(
     if len(train) < 2 or not test:
         raise ValueError(f"a linear readout needs at least 2 training episodes and 1 test episode, got {len(train)}")
 
-    def stack(pairs):
-        return np.concatenate([f for f, _ in pairs]).astype(np.float64), np.concatenate([r for _, r in pairs])
-
-    x, y = stack(train)
+    x = np.concatenate([f for f, _ in train]).astype(np.float64)
     mean, std = x.mean(0), x.std(0) + 1e-6
+
+    def stack(pairs):  # standardised features and rewards of these episodes
+        return np.concatenate([(f - mean) / std for f, _ in pairs]), np.concatenate([r for _, r in pairs])
+
     held = np.arange(len(train)) % 4 == min(3, len(train) - 1)  # every fourth, at least one
     fit_x, fit_y = stack([pair for pair, h in zip(train, held) if not h])
     val_x, val_y = stack([pair for pair, h in zip(train, held) if h])
     scores = {}
     for ridge in RIDGES:
-        weights, bias = _ridge((fit_x - mean) / std, fit_y, ridge)
-        scores[ridge] = _r2((val_x - mean) / std @ weights + bias, val_y)
+        weights, bias = _ridge(fit_x, fit_y, ridge)
+        scores[ridge] = _r2(val_x @ weights + bias, val_y)
     best = max(scores, key=lambda k: -np.inf if np.isnan(scores[k]) else scores[k])
-    weights, bias = _ridge((x - mean) / std, y, best)
+    x, y = stack(train)
+    weights, bias = _ridge(x, y, best)
     test_x, test_y = stack(test)
-    return {
-        "r2": _r2((test_x - mean) / std @ weights + bias, test_y),
-        "r2_train": _r2((x - mean) / std @ weights + bias, y),
-        "ridge": best,
-    }
+    return {"r2": _r2(test_x @ weights + bias, test_y), "r2_train": _r2(x @ weights + bias, y), "ridge": best}
 
 
 # --- the probe ---

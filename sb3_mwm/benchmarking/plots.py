@@ -66,7 +66,8 @@ def plot_curves(results: list[dict], reference: list[dict], path, metric: str = 
                 curves[f"paper {r['method']}"].append((r["steps"], r[metric]))
         for label, runs in sorted(curves.items()):
             curve = method_curve(runs)
-            steps, complete = curve["steps"] / scale, int((curve["runs"] == len(runs)).sum())
+            steps = curve["steps"] / scale
+            complete = int(np.flatnonzero(curve["runs"] == len(runs)).max(initial=-1)) + 1  # up to the last such step
             color, style = styles[label]
             ax.plot(steps[:complete], curve["mean"][:complete], style, color=color, label=label, linewidth=1.5)
             if complete < len(steps):  # from the last step every run reached on: fewer runs, dotted
