@@ -11,8 +11,9 @@ and held-out episodes of the same kinds. For each variant (``benchmarks/ablation
 precision, MWM's AE trains alone for its AE-only budget, then a fresh world model trains for
 ``--wm-updates`` on its tokens, with the AE frozen and with it training on; DreamerV2's world model trains
 as many updates on the pixels. ``--replay-kwarg episodes_per_level=0`` trains on the random prefill alone (the
-held-out episodes keep the scripted ones). Each configuration writes
-``records/<task>_<mixed|random>_<variant>_<amp>.json`` (command,
+held-out episodes keep the scripted ones); ``episodes_per_level=15`` gives
+the world model three times the scripted episodes (replay ``mixed-15``). Each configuration writes
+``records/<task>_<replay>_<variant>_<amp>.json`` (command,
 config, CPU, commit, the replay's episodes, every measurement) and is skipped when its record exists;
 ``probe.md`` is the table of every record. See :mod:`sb3_mwm.probe` for the measures.
 """
@@ -80,9 +81,12 @@ def replay_spec(task: str, seed: int, pairs: list[str]) -> ProbeReplaySpec:
 
 
 def replay_kind(spec: ProbeReplaySpec) -> str:
-    """``"mixed"``: the random prefill and the scripted policy's episodes; ``"random"``: the prefill alone (the
-    data a run's world model starts on)."""
-    return "mixed" if spec.episodes_per_level and spec.noise_levels else "random"
+    """``"mixed"``: the random prefill and the scripted policy's episodes (``"mixed-15"`` with 15 a noise level
+    instead of the default's); ``"random"``: the prefill alone (the data a run's world model starts on)."""
+    if not (spec.episodes_per_level and spec.noise_levels):
+        return "random"
+    default = ProbeReplaySpec(task=spec.task).episodes_per_level
+    return "mixed" if spec.episodes_per_level == default else f"mixed-{spec.episodes_per_level}"
 
 
 def _cell(value, digits: int = 2) -> str:

@@ -180,16 +180,25 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
         args += ["--replay-kwarg", f"{field}={value}"]
     representation_probe.main(args)
     records = sorted(path.name for path in (tmp_path / "records").glob("*.json"))
-    assert records == ["reach_mixed_dreamerv2_none.json", "reach_mixed_mwm-free-nats-1_none.json"]
-    record = json.loads((tmp_path / "records" / "reach_mixed_mwm-free-nats-1_none.json").read_text())
+    assert records == ["reach_mixed-1_dreamerv2_none.json", "reach_mixed-1_mwm-free-nats-1_none.json"]
+    record = json.loads((tmp_path / "records" / "reach_mixed-1_mwm-free-nats-1_none.json").read_text())
     assert record["overrides"] == {"free_bits": 1.0, "amp": "none"} and record["result"]["config"]["free_bits"] == 1.0
     assert record["command"].startswith("python benchmarks/representation_probe.py --tasks reach")
     assert record["environment"]["cpu_model"] and record["replay"]["spec"]["episode_length"] == 25
     table = (tmp_path / "probe.md").read_text()
-    assert "| reach | mixed | mwm-free-nats-1 | none | frozen |" in table
-    assert "| reach | mixed | dreamerv2 | none | pixels |" in table
+    assert "| reach | mixed-1 | mwm-free-nats-1 | none | frozen |" in table
+    assert "| reach | mixed-1 | dreamerv2 | none | pixels |" in table
     header, rule, *rows = [line for line in table.splitlines() if line.startswith("|")]
     assert all(line.count("|") == header.count("|") for line in (rule, *rows))
     capsys.readouterr()
     representation_probe.main(args)  # every record exists: nothing trains
     assert capsys.readouterr().out.count("recorded; skipped") == 2
+
+
+def test_replay_kind_names_the_replay_by_its_scripted_episodes():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from representation_probe import replay_kind
+
+    assert replay_kind(ProbeReplaySpec(task="door-lock")) == "mixed"
+    assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=0)) == "random"
+    assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=15)) == "mixed-15"
