@@ -15,12 +15,13 @@ held-out episodes keep the scripted ones); ``episodes_per_level=15`` gives
 the world model three times the scripted episodes (replay ``mixed-15``). Each configuration writes
 ``records/<task>_<replay>_<variant>_<amp>.json`` (command,
 config, CPU, commit, the replay's episodes, every measurement) and is skipped when its record exists;
-``probe.md`` is the table of every record. See :mod:`sb3_mwm.probe` for the measures.
+``probe.md`` is the table of every record, ``probe.png`` its KL curves. See :mod:`sb3_mwm.probe` for the measures.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import pathlib
 import sys
@@ -118,6 +119,42 @@ def table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def plot_probe(records: list[dict], path: pathlib.Path) -> None:
+    """Per task and replay, the KL a step (top) and the share of the target's frame-dependent variance the
+    decoder predicts (bottom) over the world-model updates, a line per variant, precision and mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for record in records:
+        groups.setdefault((record["task"], record.get("replay_kind", "mixed")), []).append(record)
+    # One colour per variant and mode in every panel; fp32 dashed, bf16 solid.
+    kinds = sorted({(r["variant"], mode) for r in records for mode in r["result"]["world_model"]})
+    colours = dict(zip(kinds, itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])))
+    figure, axes = plt.subplots(2, len(groups), figsize=(4.2 * len(groups), 5.2), squeeze=False, sharex="col")
+    for column, ((task, replay), group) in enumerate(sorted(groups.items())):
+        top, bottom = axes[0, column], axes[1, column]
+        for record in sorted(group, key=lambda r: (r["variant"], r["amp"])):
+            for mode, run in record["result"]["world_model"].items():
+                log = [entry for entry in run["log"] if "kl" in entry]
+                steps = [entry["updates"] for entry in log]
+                style = {"color": colours[record["variant"], mode], "ls": "--" if record["amp"] == "none" else "-"}
+                label = f"{record['variant']} {record['amp']} {mode}"
+                top.plot(steps, [entry["kl"] for entry in log], label=label, **style)
+                bottom.plot(steps, [entry["explained"] for entry in log], **style)
+        top.set_title(f"{task}, {replay} replay", fontsize=9)
+        top.set_ylabel("KL (nats a step)")
+        bottom.set_ylabel("target explained")
+        bottom.set_xlabel("world-model updates")
+        bottom.set_ylim(-0.1, 1.0)
+        top.legend(fontsize=6)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
 def write_table(out: pathlib.Path) -> str:
     records = [json.loads(path.read_text()) for path in sorted(out.glob("records/*.json"))]
     if not records:
@@ -140,8 +177,11 @@ def write_table(out: pathlib.Path) -> str:
             "",
             table(records),
             "",
+            "![KL and target explained over the world-model updates](probe.png)",
+            "",
         ]
     )
+    plot_probe(records, out / "probe.png")
     (out / "probe.md").write_text(text)
     return text
 

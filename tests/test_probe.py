@@ -186,6 +186,7 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     assert record["command"].startswith("python benchmarks/representation_probe.py --tasks reach")
     assert record["environment"]["cpu_model"] and record["replay"]["spec"]["episode_length"] == 25
     table = (tmp_path / "probe.md").read_text()
+    assert "(probe.png)" in table and (tmp_path / "probe.png").stat().st_size > 1000
     assert "| reach | mixed-1 | mwm-free-nats-1 | none | frozen |" in table
     assert "| reach | mixed-1 | dreamerv2 | none | pixels |" in table
     header, rule, *rows = [line for line in table.splitlines() if line.startswith("|")]
