@@ -83,11 +83,14 @@ def replay_spec(task: str, seed: int, pairs: list[str]) -> ProbeReplaySpec:
 
 def replay_kind(spec: ProbeReplaySpec) -> str:
     """``"mixed"``: the random prefill and the scripted policy's episodes (``"mixed-15"`` with 15 a noise level
-    instead of the default's); ``"random"``: the prefill alone (the data a run's world model starts on)."""
+    instead of the default's); ``"random"``: the prefill alone (the data a run's world model starts on); with
+    ``-heldout<seed>`` where the held-out episodes have their own seed."""
     if not (spec.episodes_per_level and spec.noise_levels):
-        return "random"
-    default = ProbeReplaySpec(task=spec.task).episodes_per_level
-    return "mixed" if spec.episodes_per_level == default else f"mixed-{spec.episodes_per_level}"
+        kind = "random"
+    else:
+        default = ProbeReplaySpec(task=spec.task).episodes_per_level
+        kind = "mixed" if spec.episodes_per_level == default else f"mixed-{spec.episodes_per_level}"
+    return kind if spec.heldout_seed is None else f"{kind}-heldout{spec.heldout_seed}"
 
 
 def _cell(value, digits: int = 2) -> str:

@@ -72,6 +72,9 @@ class ProbeReplaySpec:
     """Held-out episodes of the scripted policy at each noise level (never trained on)."""
     heldout_random: int = 2
     """Held-out episodes of random actions."""
+    heldout_seed: int | None = None
+    """Draw the held-out episodes from their own stream with this seed, so that replays differing only in
+    their trained-on episodes share them; ``None``: drawn after the trained-on ones, from ``seed``'s stream."""
     episode_length: int = 250
     fast_render: bool = True
     """The comparison's rendering (``fast_render``)."""
@@ -87,7 +90,10 @@ class ProbeReplaySpec:
 
     def key(self) -> str:
         """The cache folder's name: task, seed and a hash of every field."""
-        digest = hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+        fields = dataclasses.asdict(self)
+        if fields["heldout_seed"] is None:  # the default leaves the hash of every other field as it was
+            del fields["heldout_seed"]
+        digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10]
         return f"{self.task}_seed{self.seed}_{digest}"
 
 
@@ -159,6 +165,8 @@ def build_probe_replay(spec: ProbeReplaySpec, cache: str | os.PathLike | None = 
             buffer = SequenceReplayBuffer(
                 len(plan) * (spec.episode_length + 1) + 1, OBSERVATION_SPACE, ACTION_SPACE, storage="memory"
             )
+            if part == "heldout" and spec.heldout_seed is not None:
+                rng = np.random.default_rng(spec.heldout_seed)
             episodes[part] = _record_episodes(env, plan, rng, buffer, policy)
             buffer.save(partial / part)
             if verbose:

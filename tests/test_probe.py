@@ -116,6 +116,20 @@ def test_probe_replay_is_recorded_once_with_its_episodes(replay, monkeypatch):
         build_probe_replay(ProbeReplaySpec(task="not-a-task"), replay.parent)
 
 
+def test_replays_with_their_own_heldout_seed_share_the_heldout_episodes(tmp_path):
+    import dataclasses
+
+    small = dataclasses.replace(SPEC, noise_levels=(1.0,), heldout_per_level=0, heldout_random=1, heldout_seed=7)
+    larger = dataclasses.replace(small, episodes_per_level=2)
+    actions = []
+    for spec in (small, larger, dataclasses.replace(small, heldout_seed=8)):
+        folder = build_probe_replay(spec, tmp_path, verbose=False)
+        actions.append(np.load(folder / "heldout" / "action.npy"))
+    assert np.array_equal(actions[0], actions[1]) and not np.array_equal(actions[0], actions[2])
+    # Without a held-out seed the key, and so every cached replay, stays as it was.
+    assert dataclasses.replace(SPEC, heldout_seed=None).key() == SPEC.key() != small.key()
+
+
 def _finite(value) -> bool:
     return value is None or np.isfinite(value)
 
@@ -203,3 +217,4 @@ def test_replay_kind_names_the_replay_by_its_scripted_episodes():
     assert replay_kind(ProbeReplaySpec(task="door-lock")) == "mixed"
     assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=0)) == "random"
     assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=15)) == "mixed-15"
+    assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=15, heldout_seed=1)) == "mixed-15-heldout1"
