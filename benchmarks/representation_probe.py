@@ -136,9 +136,16 @@ def plot_probe(records: list[dict], path: pathlib.Path) -> None:
     # One colour per variant and mode in every panel; fp32 dashed, bf16 solid.
     kinds = sorted({(r["variant"], mode) for r in records for mode in r["result"]["world_model"]})
     colours = dict(zip(kinds, itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])))
-    figure, axes = plt.subplots(2, len(groups), figsize=(4.2 * len(groups), 5.2), squeeze=False, sharex="col")
-    for column, ((task, replay), group) in enumerate(sorted(groups.items())):
-        top, bottom = axes[0, column], axes[1, column]
+    columns = min(3, len(groups))
+    rows = -(-len(groups) // columns)
+    figure, axes = plt.subplots(2 * rows, columns, figsize=(4.2 * columns, 5.2 * rows), squeeze=False)
+    for index in range(len(groups), rows * columns):  # the last row's empty panels
+        row, column = divmod(index, columns)
+        axes[2 * row, column].set_visible(False)
+        axes[2 * row + 1, column].set_visible(False)
+    for index, ((task, replay), group) in enumerate(sorted(groups.items())):
+        row, column = divmod(index, columns)
+        top, bottom = axes[2 * row, column], axes[2 * row + 1, column]
         for record in sorted(group, key=lambda r: (r["variant"], r["amp"])):
             for mode, run in record["result"]["world_model"].items():
                 log = [entry for entry in run["log"] if "kl" in entry]
