@@ -88,7 +88,7 @@ def replay_kind(spec: ProbeReplaySpec) -> str:
     if not (spec.episodes_per_level and spec.noise_levels):
         kind = "random"
     else:
-        default = ProbeReplaySpec(task=spec.task).episodes_per_level
+        default = ProbeReplaySpec.episodes_per_level  # the field's default
         kind = "mixed" if spec.episodes_per_level == default else f"mixed-{spec.episodes_per_level}"
     return kind if spec.heldout_seed is None else f"{kind}-heldout{spec.heldout_seed}"
 

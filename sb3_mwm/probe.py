@@ -89,10 +89,9 @@ class ProbeReplaySpec:
             raise ValueError("the replay would hold no training episode")
 
     def key(self) -> str:
-        """The cache folder's name: task, seed and a hash of every field."""
-        fields = dataclasses.asdict(self)
-        if fields["heldout_seed"] is None:  # the default leaves the hash of every other field as it was
-            del fields["heldout_seed"]
+        """The cache folder's name: task, seed and a hash of every field that is not ``None`` (so an optional
+        field left unset keeps the keys of the replays recorded without it)."""
+        fields = {name: value for name, value in dataclasses.asdict(self).items() if value is not None}
         digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10]
         return f"{self.task}_seed{self.seed}_{digest}"
 
