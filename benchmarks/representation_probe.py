@@ -97,14 +97,24 @@ def _cell(value, digits: int = 2) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
 
+def cpu_labels(records: list[dict]) -> dict[str, str]:
+    """A letter for each CPU the records ran on (A, B, ...), in sorted order of the CPUs' names."""
+    models = sorted({record["environment"]["cpu_model"] for record in records})
+    return {model: chr(ord("A") + index) for index, model in enumerate(models)}
+
+
 def table(records: list[dict]) -> str:
-    """The markdown table of every record, a row per (task, variant, precision, mode)."""
+    """The markdown table of every record, a row per (task, variant, precision, mode), below the CPUs' legend:
+    the seconds an update took carry their CPU's letter (``cpu_labels``)."""
+    labels = cpu_labels(records)
     lines = [
+        "CPUs: " + "; ".join(f"{label}: {model}" for model, label in labels.items()) + ".",
+        "",
         "| task | replay | variant | precision | world model on | token variance at start | KL after settling (min) | "
         "target explained | reward R² filtering | open loop "
         + " / ".join(map(str, OPEN_LOOP_STEPS))
         + " | reward R², trained-on episodes | linear readout R²: embedding / latent | AE reward head R² "
-        "| s / update |",
+        "| s / update (CPU) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for record in sorted(records, key=lambda r: (r["task"], r.get("replay_kind", "mixed"), r["variant"], r["amp"])):
@@ -117,7 +127,8 @@ def table(records: list[dict]) -> str:
                 f"{_cell(row['token_variance_start'], 3)} | {kl} | "
                 f"{row['explained']:.2f} | {row['reward_r2']:.2f} | {loop} | {_cell(row.get('reward_r2_trained'))} | "
                 f"{_cell(row.get('readout_r2_embedding'))} / {_cell(row.get('readout_r2_latent'))} | "
-                f"{_cell(row.get('ae_reward_r2'))} | {row['seconds_per_wm_update']:.2f} |"
+                f"{_cell(row.get('ae_reward_r2'))} | {row['seconds_per_wm_update']:.2f} "
+                f"({labels[record['environment']['cpu_model']]}) |"
             )
     return "\n".join(lines)
 

@@ -203,6 +203,8 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     assert "(probe.png)" in table and (tmp_path / "probe.png").stat().st_size > 1000
     assert "| reach | mixed-1 | mwm-free-nats-1 | none | frozen |" in table
     assert "| reach | mixed-1 | dreamerv2 | none | pixels |" in table
+    cpu = record["environment"]["cpu_model"]
+    assert f"CPUs: A: {cpu}." in table and table.count(" (A) |") == 2
     header, rule, *rows = [line for line in table.splitlines() if line.startswith("|")]
     assert all(line.count("|") == header.count("|") for line in (rule, *rows))
     capsys.readouterr()
