@@ -261,6 +261,15 @@ def test_shrink_variants_follow_the_preset_they_change(monkeypatch):
     initial = ablations.variant_overrides("mwm-ae-init-paper", "small", {})
     assert initial == {"ae_init_updates": paper.ae_init_updates, "ae_warmup": paper.ae_warmup}
     assert get_config("small").ae_init_updates < paper.ae_init_updates
+    # The paper's ratios at small's sizes: AE frames per world-model frame near the paper's 1 024 / 2 500, the
+    # feature term weighted as if over 256 channels, a longer AE-only start; at the paper's sizes, no change.
+    small = get_config("small", **ablations.variant_overrides("mwm-paper-ratios", "small", {}))
+    ratio = small.ae_batch_size / (small.batch_size * small.batch_length)
+    assert 0.35 <= ratio <= 0.5 and small.ae_batch_size % 32 == 0
+    assert small.reconstruction_scale * small.ae_width == 256
+    assert small.ae_init_updates >= 4000 and small.ae_warmup == small.ae_init_updates // 2
+    at_paper = get_config("metaworld", **ablations.variant_overrides("mwm-paper-ratios", "metaworld", {}))
+    assert at_paper == paper
     # --config wins over a variant's own change.
     assert ablations.variant_overrides("mwm-cls", "small", {"wm_input": "all"}) == {"wm_input": "all"}
     with pytest.raises(TypeError, match="Unknown MWM option"):
