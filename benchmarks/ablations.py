@@ -43,8 +43,8 @@ from sb3_mwm.common.config import MWMConfig, get_config
 def paper_ratios(config: MWMConfig) -> dict:
     """The paper's ratios at ``config``'s sizes: AE frames per world-model frame (1 024 / 2 500), the feature
     loss weighted as if summed over 256 channels, and at least 4 000 AE-only updates with a 2 000-update
-    warm-up (where the representation probe finds the tokens' variance across frames levelling off at
-    ``small`` size). At the paper's sizes it changes nothing."""
+    warm-up (at ``small`` size 10x the AE frames before the world model starts). At the paper's sizes it
+    changes nothing."""
     world_model_frames = config.batch_size * config.batch_length
     ae_batch = -(-round(1024 / 2500 * world_model_frames) // 32) * 32  # rounded up to a multiple of 32
     return {
