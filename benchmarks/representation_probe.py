@@ -84,13 +84,16 @@ def replay_spec(task: str, seed: int, pairs: list[str]) -> ProbeReplaySpec:
 def replay_kind(spec: ProbeReplaySpec) -> str:
     """``"mixed"``: the random prefill and the scripted policy's episodes (``"mixed-15"`` with 15 a noise level
     instead of the default's); ``"random"``: the prefill alone (the data a run's world model starts on); with
-    ``-heldout<seed>`` where the held-out episodes have their own seed."""
+    ``-heldout<seed>`` where the held-out episodes have their own seed, and ``-seed<seed>`` where the replay's
+    (and the models') seed is not 0."""
     if not (spec.episodes_per_level and spec.noise_levels):
         kind = "random"
     else:
         default = ProbeReplaySpec.episodes_per_level  # the field's default
         kind = "mixed" if spec.episodes_per_level == default else f"mixed-{spec.episodes_per_level}"
-    return kind if spec.heldout_seed is None else f"{kind}-heldout{spec.heldout_seed}"
+    if spec.heldout_seed is not None:
+        kind = f"{kind}-heldout{spec.heldout_seed}"
+    return kind if spec.seed == 0 else f"{kind}-seed{spec.seed}"
 
 
 def _cell(value, digits: int = 2) -> str:

@@ -220,3 +220,5 @@ def test_replay_kind_names_the_replay_by_its_scripted_episodes():
     assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=0)) == "random"
     assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=15)) == "mixed-15"
     assert replay_kind(ProbeReplaySpec(task="door-lock", episodes_per_level=15, heldout_seed=1)) == "mixed-15-heldout1"
+    assert replay_kind(ProbeReplaySpec(task="door-lock", seed=1, heldout_seed=1)) == "mixed-heldout1-seed1"
+    assert replay_kind(ProbeReplaySpec(task="door-lock", seed=2)) == "mixed-seed2"
