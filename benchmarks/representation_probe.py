@@ -86,14 +86,15 @@ def replay_kind(spec: ProbeReplaySpec) -> str:
     instead of the default's); ``"random"``: the prefill alone (the data a run's world model starts on); with
     ``-heldout<seed>`` where the held-out episodes have their own seed, and ``-seed<seed>`` where the replay's
     (and the models') seed is not 0."""
+    defaults = ProbeReplaySpec  # the fields' defaults
     if not (spec.episodes_per_level and spec.noise_levels):
         kind = "random"
     else:
-        default = ProbeReplaySpec.episodes_per_level  # the field's default
-        kind = "mixed" if spec.episodes_per_level == default else f"mixed-{spec.episodes_per_level}"
+        per_level = spec.episodes_per_level
+        kind = "mixed" if per_level == defaults.episodes_per_level else f"mixed-{per_level}"
     if spec.heldout_seed is not None:
         kind = f"{kind}-heldout{spec.heldout_seed}"
-    return kind if spec.seed == 0 else f"{kind}-seed{spec.seed}"
+    return kind if spec.seed == defaults.seed else f"{kind}-seed{spec.seed}"
 
 
 def _cell(value, digits: int = 2) -> str:
