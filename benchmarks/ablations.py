@@ -21,7 +21,9 @@ found the ``small`` MWM's reward model under-predicting the rare large rewards, 
 its fit (benchmarks/results/fair_cpu/README.md). Two variants depart from the paper, as remedies the
 representation probe tests (benchmarks/representation_probe.py): mwm-free-nats-1 (DreamerV3's free nats:
 no KL gradient below 1 nat a step) and mwm-paper-ratios (the paper's AE frames per world-model frame,
-the feature weight of 256 channels and a longer AE-only start, at the preset's sizes).
+the feature weight of 256 channels and a longer AE-only start, at the preset's sizes). mwm-ae-<width>x<depth>
+(width 128, 192, 256 x depth 2, 4) is the probe's AE-size axis: the AE alone resized, the world model as the
+preset's.
 """
 
 from __future__ import annotations
@@ -55,6 +57,22 @@ def paper_ratios(config: MWMConfig) -> dict:
     }
 
 
+def ae_size(width: int, depth: int) -> dict:
+    """An AE of ``width`` channels and ``depth`` encoder blocks, its decoder as wide and 2 (``depth`` 2) or 3
+    (``depth`` 4) blocks deep, its stem at width/8, /4, /2: ``ae-128x2`` is ``small``'s AE, ``ae-256x4``
+    the paper's."""
+    return {
+        "stem_channels": (width // 8, width // 4, width // 2),
+        "ae_width": width,
+        "ae_depth": depth,
+        "ae_decoder_width": width,
+        "ae_decoder_depth": 2 if depth <= 2 else 3,
+    }
+
+
+AE_SIZES = [(width, depth) for width in (128, 192, 256) for depth in (2, 4)]
+"""The probe's AE-size axis (variants ``mwm-ae-<width>x<depth>``)."""
+
 # A variant's overrides: fixed, or a function of the config it changes (the preset with --config applied).
 VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm": ("mwm", {}),
@@ -73,6 +91,7 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     # Departures from the paper, remedies the probe tests (benchmarks/representation_probe.py).
     "mwm-free-nats-1": ("mwm", {"free_bits": 1.0}),  # DreamerV3's free nats: no KL gradient below 1 nat a step
     "mwm-paper-ratios": ("mwm", paper_ratios),
+    **{f"mwm-ae-{width}x{depth}": ("mwm", ae_size(width, depth)) for width, depth in AE_SIZES},
     "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),
