@@ -399,9 +399,12 @@ def test_target_critic_hard_copied_every_n_updates():
 def test_optimiser_warmup_weight_decay_and_nan_error():
     layer = torch.nn.Linear(3, 3)
     optimizer = ModuleOptimizer("ae", [layer], lr=1e-3, warmup=4, weight_decay=0.5, decay_all=True)
-    assert [optimizer.current_lr() for _ in range(1)] == [pytest.approx(2.5e-4)]
+    # The authors' warm-up: lr * updates / warmup, counted before the update (the first update's rate is 0).
+    rates = []
     for _ in range(5):
+        rates.append(optimizer.current_lr())
         metrics = optimizer.step(layer(torch.ones(1, 3)).sum())
+    assert rates == pytest.approx([0.0, 2.5e-4, 5e-4, 7.5e-4, 1e-3])
     assert optimizer.current_lr() == pytest.approx(1e-3) and metrics["ae_lr"].item() == pytest.approx(1e-3)
     assert optimizer.state_dict()["updates"] == 5
     # Decoupled decay halves the weights each step (on top of Adam's tiny step).
@@ -423,6 +426,45 @@ def test_optimiser_warmup_weight_decay_and_nan_error():
     critic.raise_if_not_finite()  # the flags were consumed
     critic.step(layer(torch.ones(1, 3)).sum())  # and training can go on
     assert not all(torch.equal(a, b) for a, b in zip(before, layer.parameters()))
+
+
+def test_optimiser_follows_tensorflow_adam_decay_and_kernel_pattern():
+    """Three updates against TensorFlow's Adam written out (epsilon added to sqrt(v) before the bias
+    correction), with the weight decay applied to the weights before each step and only to kernels."""
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.dense = torch.nn.Linear(3, 2)
+            self.norm = torch.nn.LayerNorm(2)
+            self.token = torch.nn.Parameter(torch.full((1, 1, 2), 0.5))
+
+    torch.manual_seed(0)
+    net = Net()
+    lr, eps, decay, beta1, beta2 = 1e-2, 1e-3, 0.1, 0.9, 0.999
+    optimizer = ModuleOptimizer("model", [net], lr=lr, eps=eps, clip=None, weight_decay=decay)
+    params = dict(net.named_parameters())
+    expected = {name: p.detach().double().clone() for name, p in params.items()}
+    m = {name: torch.zeros_like(v) for name, v in expected.items()}
+    v = {name: torch.zeros_like(value) for name, value in expected.items()}
+    x = torch.randn(4, 3)
+    for step in range(1, 4):
+        loss = (net.norm(net.dense(x * step)) * net.token[0, 0]).square().sum()
+        grads = dict(zip(params, torch.autograd.grad(loss, list(params.values()))))
+        optimizer.step((net.norm(net.dense(x * step)) * net.token[0, 0]).square().sum())
+        for name, g in grads.items():
+            g = g.double()
+            if name == "dense.weight":  # the only kernel: biases, the norm's gain and the token are not decayed
+                expected[name] *= 1 - decay
+            m[name] = beta1 * m[name] + (1 - beta1) * g
+            v[name] = beta2 * v[name] + (1 - beta2) * g * g
+            lr_t = lr * (1 - beta2**step) ** 0.5 / (1 - beta1**step)
+            expected[name] -= lr_t * m[name] / (v[name].sqrt() + eps)
+        for name, p in params.items():
+            torch.testing.assert_close(p.detach().double(), expected[name], rtol=1e-5, atol=1e-7, msg=name)
+    # PyTorch's epsilon is another optimiser: the same updates differ where sqrt(v) is near eps.
+    assert ModuleOptimizer("m", [torch.nn.Linear(2, 2)], lr=lr, eps=eps, eps_hat=False).current_eps() == eps
+    assert optimizer.current_eps() == pytest.approx(eps / (1 - beta2**4) ** 0.5)
 
 
 def test_finite_check_reports_the_earliest_bad_update_across_optimisers():

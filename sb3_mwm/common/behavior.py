@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import copy
 
 import torch
 from torch import nn
@@ -102,7 +101,8 @@ class ActorCritic(nn.Module):
         self.action_dim = action_dim
         self.actor = Actor(feature, action_dim, config)
         self.critic = Critic(feature, config)
-        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        # Initialised on its own, as the authors' (used by the first update, then a copy of the critic).
+        self.target_critic = Critic(feature, config).requires_grad_(False)
         self.reward_normalizer = RewardNormalizer(config.reward_norm_momentum)
         self.critic_updates = 0  # a host counter (saved as extra state): no device sync to read it
 
@@ -139,7 +139,8 @@ class ActorCritic(nn.Module):
         }
 
     def update_target(self) -> None:
-        """Hard-copy the critic into the target every ``target_update_every`` updates (first call too)."""
+        """Hard-copy the critic into the target every ``target_update_every`` updates, the first after the first
+        update (which used the target's own initial weights)."""
         if self.critic_updates % self.config.target_update_every == 0:
             self.target_critic.load_state_dict(self.critic.state_dict())
         self.critic_updates += 1
@@ -170,7 +171,9 @@ class ActorCritic(nn.Module):
             objective = target[1:] + config.actor_entropy * seq["entropy"][:-1]  # states 0..H-2
             actor_loss = -(weight[:-2] * objective).mean()
         critic_value = self.critic(feature[:-1].detach())
-        critic_loss = (weight[:-1] * 0.5 * (critic_value - target.detach()) ** 2).mean()
+        # The authors' MSEDist: the squared error, without eq. 10's 1/2 (Adam is invariant to the factor but
+        # for its epsilon and the gradient clip).
+        critic_loss = (weight[:-1] * (critic_value - target.detach()) ** 2).mean()
         metrics = {
             "actor_loss": actor_loss.detach(),
             "critic_loss": critic_loss.detach(),

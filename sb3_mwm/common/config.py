@@ -52,7 +52,12 @@ class MWMConfig:
     freeze_autoencoder: bool = False
     """Never update the autoencoder (e.g. one transferred from another task, appendix L)."""
     ae_reward_head: bool = True
-    """Predict the frame's reward from the AE's reward token (appendix L)."""
+    """Predict the frame's reward in the AE (appendix L); a reward token joins the decoder's input either way."""
+    ae_reward_input: str = "last_patch"
+    """What the AE's reward head (a dense layer to one output) reads: ``"last_patch"`` the last image patch's
+    pixel prediction (the authors' code, which made the paper's curves: its decoder reassigns the variable
+    that held the reward token's output) or ``"reward_token"`` the reward token's own output (the paper's
+    text, and the authors' follow-up code)."""
     ae_reward_scale: float = 1.0
     ae_lr: float = 3e-4
     ae_weight_decay: float = 1e-6
@@ -133,6 +138,9 @@ class MWMConfig:
 
     # --- Optimisers (all four) ---
     adam_eps: float = 1e-5
+    adam_eps_hat: bool = True
+    """Adam's epsilon as TensorFlow adds it (the authors' code): to ``sqrt(v)`` before the bias correction,
+    i.e. PyTorch's ``eps / sqrt(1 - beta2^t)`` at step t; ``False``: PyTorch's epsilon."""
     grad_clip: float = 100.0
 
     # --- Schedule and replay ---
@@ -167,6 +175,7 @@ class MWMConfig:
             "dreamer_encoder": ("cnn", "vit"),
             "reward_dist": ("symlog", "gaussian"),
             "actor_std_form": ("mwm", "dreamerv2"),
+            "ae_reward_input": ("last_patch", "reward_token"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

@@ -1,4 +1,4 @@
-"""Adam with the authors' extras: global-norm clipping, decoupled weight decay, linear warm-up.
+"""Adam as the authors' TensorFlow code runs it: global-norm clipping, decoupled weight decay, linear warm-up.
 
 Updates never synchronise the host with the device. Whether a loss (and its gradients) were finite
 is kept on the device; a non-finite update is skipped there (fused Adam's ``found_inf``, the same
@@ -34,18 +34,23 @@ class _Pending:
 class ModuleOptimizer:
     """One optimiser of the four (autoencoder, world model, actor, critic).
 
-    Follows the authors' ``tfutils.Optimizer``: Adam, then global-norm clipping, then weight decay
-    applied as ``p *= 1 - weight_decay`` after each step (decoupled and not scaled by the learning
-    rate), optionally only on weight matrices (the ``kernel`` pattern). The learning rate ramps up
-    linearly over ``warmup`` updates. Exposes ``state_dict`` / ``load_state_dict`` so SB3 saves it.
+    Follows the authors' ``tfutils.Optimizer`` on TensorFlow's Adam: global-norm clipping, then weight
+    decay ``p *= 1 - weight_decay`` on the weights before the Adam step (decoupled and not scaled by the
+    learning rate), optionally only on weight matrices and conv kernels (the ``kernel`` pattern: no
+    biases, norms or learned tokens), then Adam with TensorFlow's epsilon, which is added to
+    ``sqrt(v)`` before the bias correction ("epsilon hat"; in PyTorch's form ``eps / sqrt(1 - beta2^t)``
+    at step t, ~30x ``eps`` at the first step). The learning rate ramps up linearly from 0 over
+    ``warmup`` updates (``lr * updates / warmup``, counted before the update: the first update's rate
+    is 0). Exposes ``state_dict`` / ``load_state_dict`` so SB3 saves it.
 
     :param name: name used in metrics and errors (``"ae"``, ``"model"``, ``"actor"``, ``"critic"``).
     :param modules: the modules whose parameters this optimiser owns.
     :param lr: learning rate.
     :param eps: Adam epsilon.
+    :param eps_hat: ``eps`` in TensorFlow's form (above); ``False``: PyTorch's (added after the bias correction).
     :param clip: global gradient-norm clip (``None`` or 0 for none).
     :param weight_decay: decoupled decay factor per update.
-    :param decay_all: decay every parameter (the autoencoder) instead of weight matrices only.
+    :param decay_all: decay every parameter (the autoencoder) instead of weight matrices and kernels only.
     :param warmup: linear learning-rate warm-up length in updates (0 for none).
     :param check_finite: skip non-finite updates and report them (see :func:`raise_if_not_finite`).
     :param grad_scaling: scale the loss with a ``torch.amp.GradScaler`` (fp16 autocast); overflowing
@@ -61,6 +66,7 @@ class ModuleOptimizer:
         lr: float,
         eps: float = 1e-5,
         clip: float | None = 100.0,
+        eps_hat: bool = True,
         weight_decay: float = 0.0,
         decay_all: bool = False,
         warmup: int = 0,
@@ -68,11 +74,15 @@ class ModuleOptimizer:
         grad_scaling: bool = False,
     ):
         self.name = name
-        self.params = [p for m in modules for p in m.parameters() if p.requires_grad]
+        named = [(key, p) for m in modules for key, p in m.named_parameters() if p.requires_grad]
+        self.params = [p for _, p in named]
         if not self.params:
             raise ValueError(f"optimiser {name!r} got no trainable parameters")
-        self.decay_params = [p for p in self.params if decay_all or p.ndim >= 2]
+        # TensorFlow's `kernel`s are the dense layers' matrices and the convs' filters: `weight`s of two or
+        # more dimensions (a LayerNorm's weight is its gain, a learned token is no kernel).
+        self.decay_params = [p for key, p in named if decay_all or (key.endswith("weight") and p.ndim >= 2)]
         self.lr, self.clip, self.weight_decay, self.warmup = lr, clip, weight_decay, warmup
+        self.eps, self.eps_hat = eps, eps_hat
         self.check_finite = check_finite
         self.grad_scaling = grad_scaling
         self.scaler: torch.amp.GradScaler | None = None  # built on the first step, on the loss's device
@@ -86,7 +96,14 @@ class ModuleOptimizer:
         """Learning rate of the next update (after warm-up: ``lr``)."""
         if self.warmup <= 0:
             return self.lr
-        return self.lr * min(1.0, (self.updates + 1) / self.warmup)
+        return self.lr * min(1.0, self.updates / self.warmup)
+
+    def current_eps(self) -> float:
+        """PyTorch's Adam epsilon for the next update: ``eps``, or TensorFlow's ``eps`` in PyTorch's form."""
+        if not self.eps_hat:
+            return self.eps
+        beta2 = self.optimizer.defaults["betas"][1]
+        return self.eps / (1.0 - beta2 ** (self.updates + 1)) ** 0.5
 
     def _get_scaler(self, device: torch.device) -> torch.amp.GradScaler:
         if self.scaler is None:
@@ -111,9 +128,13 @@ class ModuleOptimizer:
             grads = [p.grad for p in self.params if p.grad is not None]
             grad_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
         applied = loss_finite & torch.isfinite(grad_norm)
-        lr = self.current_lr()
+        if self.weight_decay and self.decay_params:  # before the Adam step, as the authors' code applies it
+            with torch.no_grad():
+                keep = 1.0 - self.weight_decay * applied.to(self.decay_params[0].dtype)
+                torch._foreach_mul_(self.decay_params, keep)
+        lr, eps = self.current_lr(), self.current_eps()
         for group in self.optimizer.param_groups:
-            group["lr"] = lr
+            group["lr"], group["eps"] = lr, eps
         if scaler is not None:
             scaler.step(self.optimizer)  # skips on overflow, on the device (fused Adam)
             scaler.update()
@@ -125,10 +146,6 @@ class ModuleOptimizer:
                 del self.optimizer.found_inf
         else:
             self.optimizer.step()
-        if self.weight_decay:
-            with torch.no_grad():
-                keep = 1.0 - self.weight_decay * applied.to(self.decay_params[0].dtype)
-                torch._foreach_mul_(self.decay_params, keep)
         self.updates += 1
         if self.check_finite:
             # With a scaler, overflowing gradients are routine (the scale adapts): only the loss counts.

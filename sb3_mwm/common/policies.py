@@ -92,7 +92,12 @@ class DreamerPolicy(BasePolicy):
     def build_optimizers(self) -> None:
         """The world-model, actor and critic optimisers."""
         config = self.config
-        common = {"eps": config.adam_eps, "clip": config.grad_clip, "grad_scaling": config.amp == "fp16"}
+        common = {
+            "eps": config.adam_eps,
+            "eps_hat": config.adam_eps_hat,
+            "clip": config.grad_clip,
+            "grad_scaling": config.amp == "fp16",
+        }
         self.model_optimizer = ModuleOptimizer(
             "model", [self.world_model], config.model_lr, weight_decay=config.model_weight_decay, **common
         )

@@ -21,13 +21,21 @@ Dense = dict[str, Callable[[torch.Tensor], torch.Tensor]]
 
 
 class LayerNormGRUCell(nn.Module):
-    """DreamerV2's GRU: one dense layer on [x, h], LayerNorm, update gate biased by -1."""
+    """DreamerV2's GRU: one dense layer (with a bias, as Keras' ``Dense``) on [x, h], LayerNorm, update gate
+    biased by -1."""
 
     def __init__(self, in_dim: int, size: int, update_bias: float = -1.0):
         super().__init__()
         self.size, self.update_bias = size, update_bias
-        self.layer = init_dense(nn.Linear(in_dim + size, 3 * size, bias=False))
+        self.layer = init_dense(nn.Linear(in_dim + size, 3 * size))
         self.norm = nn.LayerNorm(3 * size, eps=1e-3)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Weights saved by sb3-mwm 0.1 have no GRU bias: a zero bias computes what they computed.
+        key = prefix + "layer.bias"
+        if prefix + "layer.weight" in state_dict and key not in state_dict:
+            state_dict[key] = torch.zeros_like(self.layer.bias)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(
         self, x: torch.Tensor, h: torch.Tensor, layer: Callable[[torch.Tensor], torch.Tensor] | None = None

@@ -17,6 +17,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 class MaskedAutoencoder(nn.Module):
     """Conv stem -> random token masking -> ViT encoder -> ViT decoder -> pixel and reward heads.
 
+    The reward head reads the last patch's pixel prediction (the authors' code) or the reward token's output
+    (``config.ae_reward_input``).
+
     Frames are (B, C, H, W) uint8 (or float in [0, 255]); they are scaled to [0, 1] and standardised
     with ImageNet statistics on the model's device.
 
@@ -61,7 +64,8 @@ class MaskedAutoencoder(nn.Module):
         self.register_buffer("reward_pos", dec_corner, persistent=False)
         self.decoder = ViT(dec, config.ae_decoder_depth, config.ae_decoder_heads, config.mlp_ratio)
         self.pixel_head = init_dense(nn.Linear(dec, config.patch_size**2 * 3))
-        self.reward_head = init_output(nn.Linear(dec, 1), 1.0) if config.ae_reward_head else None
+        reward_in = config.patch_size**2 * 3 if config.ae_reward_input == "last_patch" else dec
+        self.reward_head = init_output(nn.Linear(reward_in, 1), 1.0) if config.ae_reward_head else None
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         # normalize() as one multiply-add: (x / 255 - mean) / std = x * scale + shift.
@@ -124,7 +128,11 @@ class MaskedAutoencoder(nn.Module):
             x = torch.cat([x, (self.mask_token + self.reward_pos).to(x.dtype).expand(batch, 1, dim)], 1)
         x = self.decoder(x)
         pixels = self.pixel_head(x[:, 1 : 1 + self.num_patches])
-        reward = self.reward_head(x[:, -1]).squeeze(-1) if self.reward_head is not None else None
+        reward = None
+        if self.reward_head is not None:
+            # config.ae_reward_input: the last patch's pixel prediction (the authors' code) or the reward token.
+            reward_in = pixels[:, -1] if self.config.ae_reward_input == "last_patch" else x[:, -1]
+            reward = self.reward_head(reward_in).squeeze(-1)
         return pixels, reward
 
     def loss(self, frames: torch.Tensor, reward: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

@@ -39,6 +39,7 @@ class MWMPolicy(DreamerPolicy):
             [self.autoencoder],
             config.ae_lr,
             eps=config.adam_eps,
+            eps_hat=config.adam_eps_hat,
             clip=config.grad_clip,
             weight_decay=config.ae_weight_decay,
             decay_all=True,
