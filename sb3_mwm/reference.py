@@ -1,10 +1,11 @@
-"""Our side of the reference check: MWM's updates against the authors' TensorFlow code, term by term.
+"""Our side of the reference check: MWM's and DreamerV2's updates against the TensorFlow code they follow.
 
-The authors' side (``benchmarks/reference_check/authors_side.py``, in a TensorFlow venv of its own) runs their
-``train_mae``, ``WorldModel.train`` and ``ActorCritic.train`` on a fixed batch with injected random draws and
-saves the initial weights, the batches, the draws, and per recorded iteration every metric, gradient, weight
-and intermediate tensor. Here an :class:`~sb3_mwm.mwm.policies.MWMPolicy` of the same sizes takes those
-weights (:func:`load_authors_weights`), replays those draws (:func:`replayed_draws`), runs the same updates
+The authors' side (``benchmarks/reference_check/authors_side.py``, in a TensorFlow venv of its own) runs the
+MWM authors' code (``younggyoseo/MWM``: ``train_mae``, ``WorldModel.train``, ``ActorCritic.train``) or
+DreamerV2's (``danijar/dreamerv2``: ``WorldModel.train``, ``ActorCritic.train``) on a fixed batch with injected
+random draws and saves the initial weights, the batches, the draws, and per recorded iteration every metric,
+gradient, weight and intermediate tensor. Here a policy of the same sizes takes those weights
+(:func:`load_authors_weights`), replays those draws (:func:`replayed_draws`), runs the same updates
 (:func:`run_updates`) and every term is compared (:func:`compare`). ``benchmarks/reference_check/run.py``
 drives both sides; ``tests/test_reference.py`` checks our side against a saved authors' record on every commit,
 with no TensorFlow.
@@ -31,6 +32,9 @@ from sb3_mwm.common import behavior as behavior_module
 from sb3_mwm.common import rssm as rssm_module
 from sb3_mwm.common.config import MWMConfig, get_config
 from sb3_mwm.common.distributions import TruncatedNormal
+from sb3_mwm.common.policies import DreamerPolicy
+from sb3_mwm.dreamerv2.dreamerv2 import DreamerV2
+from sb3_mwm.dreamerv2.policies import DreamerV2Policy
 from sb3_mwm.mwm.policies import MWMPolicy
 
 ACTION_DIM = 4
@@ -46,19 +50,87 @@ SIZES = {
 """The sizes the check runs at: a preset, overrides, and the (sequences, length) of the two batches."""
 
 
-def check_config(size: str) -> MWMConfig:
-    """The config of a check size (fp32, every other field as the preset's)."""
+ALGOS = ("mwm", "dreamerv2")
+"""The methods the check covers: MWM against ``younggyoseo/MWM``, DreamerV2 against ``danijar/dreamerv2``."""
+
+
+def check_config(size: str, algo: str = "mwm") -> MWMConfig:
+    """The config of a check size (fp32, every other field as the preset's and, for DreamerV2, its own)."""
     spec = SIZES[size]
     batch, length = spec["batch"]
     ae_batch, ae_length = spec["ae_batch"]
-    return get_config(
-        spec["preset"],
-        **spec["overrides"],
-        amp="none",
-        batch_size=batch,
-        batch_length=length,
-        ae_batch_size=ae_batch * ae_length,
+    overrides = dict(spec["overrides"]) if algo == "mwm" else DreamerV2.preset_defaults(spec["preset"])
+    overrides |= {"amp": "none", "batch_size": batch, "batch_length": length, "ae_batch_size": ae_batch * ae_length}
+    return get_config(spec["preset"], **overrides)
+
+
+def _require(config: MWMConfig, fields: dict) -> None:
+    for name, theirs in fields.items():
+        if getattr(config, name) != theirs:
+            raise ValueError(f"the authors' code has {name}={theirs!r}; this config has {getattr(config, name)!r}")
+
+
+def _optimizers(config: MWMConfig, names: tuple[str, ...]) -> dict:
+    return {
+        f"{opt}.{key}": value for opt in names for key, value in (("eps", config.adam_eps), ("clip", config.grad_clip))
+    }
+
+
+def authors_config_dreamerv2(config: MWMConfig) -> dict:
+    """danijar/dreamerv2's ``configs.yaml`` overrides (on ``defaults``) that build the DreamerV2 baseline's agent."""
+    _require(
+        config,
+        {
+            "dreamer_encoder": "cnn",
+            "img_in_activation": True,
+            "free_bits_per_element": False,
+            "reward_dist": "gaussian",
+            "reward_norm_momentum": None,
+            "actor_std_form": "dreamerv2",
+            "critic_dist": "gaussian",
+            "head_out_scale": 1.0,
+            "decay_kernels_only": False,
+            "adam_eps_hat": True,
+            "discount_head": False,
+            "reconstruction_scale": 1.0,
+            "reward_scale": 1.0,
+        },
     )
+    common = {"act": "elu", "norm": "none", "cnn_depth": config.cnn_depth, "mlp_keys": "$^", "cnn_keys": "image"}
+    head = {"layers": config.mlp_layers, "units": config.units, "act": "elu", "norm": "none"}
+    return {
+        "precision": 32,
+        "render_size": [config.image_size, config.image_size],
+        "dataset.batch": config.batch_size,
+        "dataset.length": config.batch_length,
+        "encoder": {**common, "cnn_kernels": [4, 4, 4, 4], "mlp_layers": [400]},
+        "decoder": {**common, "cnn_kernels": [5, 5, 6, 6], "mlp_layers": [400]},
+        "rssm": {
+            **{"ensemble": 1, "hidden": config.hidden, "deter": config.deter, "stoch": config.stoch},
+            **{"discrete": config.classes, "act": "elu", "norm": "none", "std_act": "sigmoid2", "min_std": 0.1},
+        },
+        "reward_head": {**head, "dist": "mse"},
+        "actor": {**head, "dist": "trunc_normal", "min_std": config.actor_min_std},
+        "critic": {**head, "dist": "mse"},
+        "kl": {"free": config.free_bits, "forward": False, "balance": config.kl_balance, "free_avg": True},
+        "loss_scales.kl": config.kl_scale,
+        "grad_heads": ["decoder", "reward"],
+        "pred_discount": False,
+        "clip_rewards": "identity",
+        "model_opt": {"opt": "adam", "lr": config.model_lr, "wd": config.model_weight_decay},
+        "actor_opt": {"opt": "adam", "lr": config.actor_lr, "wd": config.ac_weight_decay},
+        "critic_opt": {"opt": "adam", "lr": config.critic_lr, "wd": config.ac_weight_decay},
+        **_optimizers(config, ("model_opt", "actor_opt", "critic_opt")),
+        "discount": config.gamma,
+        "discount_lambda": config.lambda_,
+        "imag_horizon": config.horizon,
+        "actor_ent": config.actor_entropy,
+        "actor_grad": "dynamics",
+        "slow_target": True,
+        "slow_target_update": config.target_update_every,
+        "slow_target_fraction": 1,
+        "reward_norm": {"momentum": 1.0, "scale": 1.0, "eps": 1e-8},
+    }
 
 
 def authors_config(config: MWMConfig, ae_batch: tuple[int, int]) -> dict:
@@ -73,23 +145,27 @@ def authors_config(config: MWMConfig, ae_batch: tuple[int, int]) -> dict:
             f"the authors' conv stem has width/8, /4, /2 = {(width // 8, width // 4, width // 2)} channels; "
             f"this config's stem is {tuple(config.stem_channels)}"
         )
-    unsupported = {
-        "mask_type": ("conv", config.mask_type),
-        "wm_input": ("all", config.wm_input),
-        "reward_dist": ("symlog", config.reward_dist),
-        "actor_std_form": ("mwm", config.actor_std_form),
-        "free_bits_per_element": (True, config.free_bits_per_element),
-        "img_in_activation": (False, config.img_in_activation),
-        "ae_reward_input": ("last_patch", config.ae_reward_input),
-        "adam_eps_hat": (True, config.adam_eps_hat),
-        "discount_head": (False, config.discount_head),
-        "ae_reward_head": (True, config.ae_reward_head),
-    }
-    for name, (theirs, ours) in unsupported.items():
-        if ours != theirs:
-            raise ValueError(f"the authors' code has {name}={theirs!r}; this config has {ours!r}")
-    if config.reconstruction_scale != 1.0 or config.reward_scale != 1.0 or config.ae_reward_scale != 1.0:
-        raise ValueError("the check runs the authors' loss scales (1.0)")
+    _require(
+        config,
+        {
+            "mask_type": "conv",
+            "wm_input": "all",
+            "reward_dist": "symlog",
+            "actor_std_form": "mwm",
+            "critic_dist": "mse",
+            "head_out_scale": 0.1,
+            "decay_kernels_only": True,
+            "free_bits_per_element": True,
+            "img_in_activation": False,
+            "ae_reward_input": "last_patch",
+            "adam_eps_hat": True,
+            "discount_head": False,
+            "ae_reward_head": True,
+            "reconstruction_scale": 1.0,
+            "reward_scale": 1.0,
+            "ae_reward_scale": 1.0,
+        },
+    )
     layers = [config.units] * config.mlp_layers
     return {
         "precision": 32,
@@ -141,16 +217,15 @@ def authors_config(config: MWMConfig, ae_batch: tuple[int, int]) -> dict:
         "critic_opt.lr": config.critic_lr,
         "actor_opt.wd": config.ac_weight_decay,
         "critic_opt.wd": config.ac_weight_decay,
-        **{f"{opt}.eps": config.adam_eps for opt in ("model_opt", "mae_opt", "actor_opt", "critic_opt")},
-        **{f"{opt}.clip": config.grad_clip for opt in ("model_opt", "mae_opt", "actor_opt", "critic_opt")},
+        **_optimizers(config, ("model_opt", "mae_opt", "actor_opt", "critic_opt")),
     }
 
 
-def build_policy(config: MWMConfig) -> MWMPolicy:
-    """An MWM policy for 64x64 frames and Meta-World's 4-d actions, on the CPU."""
+def build_policy(config: MWMConfig, algo: str = "mwm") -> DreamerPolicy:
+    """An MWM or DreamerV2 policy for 64x64 frames and Meta-World's 4-d actions, on the CPU."""
     observation = spaces.Box(0, 255, (3, config.image_size, config.image_size), np.uint8)
     action = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
-    return MWMPolicy(observation, action, config=config)
+    return (MWMPolicy if algo == "mwm" else DreamerV2Policy)(observation, action, config=config)
 
 
 # --- weights: the authors' module paths -> our parameters -------------------------------------------------
@@ -167,6 +242,16 @@ def _vit_rules(ours: str, theirs: str, block: str, norm: str) -> list[tuple[str,
     ]
 
 
+_SHARED_RULES: list[tuple[str, str]] = [
+    (r"world_model\.reward_head\.hidden\.(\d+)\.", "heads_reward/dense{half}/"),
+    (r"world_model\.reward_head\.out\.", "heads_reward/out/out/"),
+    (r"actor_critic\.actor\.net\.hidden\.(\d+)\.", "actor/dense{half}/"),
+    (r"actor_critic\.actor\.net\.out\.", "actor/out/{out,std}/"),
+    (r"actor_critic\.critic\.net\.hidden\.(\d+)\.", "critic/dense{half}/"),
+    (r"actor_critic\.critic\.net\.out\.", "critic/out/out/"),
+    (r"actor_critic\.target_critic\.net\.hidden\.(\d+)\.", "target_critic/dense{half}/"),
+    (r"actor_critic\.target_critic\.net\.out\.", "target_critic/out/out/"),
+]
 _RULES: list[tuple[str, str]] = [
     (r"autoencoder\.cls_token", "mae_encoder/cls_token/cls_token"),
     (r"autoencoder\.stem\.0\.", "mae_encoder/early_conv_0/"),
@@ -193,20 +278,30 @@ _RULES: list[tuple[str, str]] = [
     (r"world_model\.rssm\.prior_logits\.", "rssm/img_dist/"),
     (r"world_model\.rssm\.obs_out\.0\.", "rssm/obs_out/"),
     (r"world_model\.rssm\.post_logits\.", "rssm/obs_dist/"),
-    (r"world_model\.reward_head\.hidden\.(\d+)\.", "heads_reward/dense{half}/"),
-    (r"world_model\.reward_head\.out\.", "heads_reward/out/out/"),
-    (r"actor_critic\.actor\.net\.hidden\.(\d+)\.", "actor/dense{half}/"),
-    (r"actor_critic\.actor\.net\.out\.", "actor/out/{out,std}/"),
-    (r"actor_critic\.critic\.net\.hidden\.(\d+)\.", "critic/dense{half}/"),
-    (r"actor_critic\.critic\.net\.out\.", "critic/out/out/"),
-    (r"actor_critic\.target_critic\.net\.hidden\.(\d+)\.", "target_critic/dense{half}/"),
-    (r"actor_critic\.target_critic\.net\.out\.", "target_critic/out/out/"),
 ]
 
 
-def authors_names(ours: str) -> list[str]:
+_RULES += _SHARED_RULES
+_DREAMERV2_RULES: list[tuple[str, str]] = [
+    (r"world_model\.encoder\.net\.(\d+)\.", "encoder/conv{half}/"),
+    (r"world_model\.decoder\.dense\.", "heads_decoder/convin/"),
+    (r"world_model\.decoder\.net\.(\d+)\.", "heads_decoder/conv{half}/"),
+    (r"world_model\.rssm\.img_in\.", "rssm/img_in/"),
+    (r"world_model\.rssm\.gru\.layer\.", "rssm/_cell/_layer/"),
+    (r"world_model\.rssm\.gru\.norm\.weight", "rssm/_cell/_norm/gamma"),
+    (r"world_model\.rssm\.gru\.norm\.bias", "rssm/_cell/_norm/beta"),
+    (r"world_model\.rssm\.img_out\.0\.", "rssm/img_out_0/"),
+    (r"world_model\.rssm\.prior_logits\.", "rssm/img_dist_0/"),
+    (r"world_model\.rssm\.obs_out\.0\.", "rssm/obs_out/"),
+    (r"world_model\.rssm\.post_logits\.", "rssm/obs_dist/"),
+    *_SHARED_RULES,
+]
+"""Our DreamerV2 parameters and danijar/dreamerv2's variables (its one-member ``EnsembleRSSM``)."""
+
+
+def authors_names(ours: str, algo: str = "mwm") -> list[str]:
     """The authors' variable path(s) of our parameter ``ours`` (two for the actor's output: mean and std)."""
-    for pattern, replacement in _RULES:
+    for pattern, replacement in _RULES if algo == "mwm" else _DREAMERV2_RULES:
         match = re.match(pattern, ours)
         if match is None:
             continue
@@ -217,15 +312,21 @@ def authors_names(ours: str) -> list[str]:
         else:
             target = match.expand(target) if match.groups() else target
         suffix = {"weight": "kernel", "bias": "bias", "": ""}[rest]
+        if target.startswith("rssm/_cell/_norm/") or not rest:  # a norm's gain and offset, a token: named in full
+            suffix = ""
         if "{out,std}" in target:
             return [target.replace("{out,std}", part) + suffix for part in ("out", "std")]
         return [target + suffix]
     raise KeyError(f"no authors' variable for {ours!r}")
 
 
-def to_ours(name: str, arrays: list[np.ndarray], like: torch.Tensor) -> torch.Tensor:
+def to_ours(
+    name: str, arrays: list[np.ndarray], like: torch.Tensor, embed_grid: tuple[int, int] | None = None
+) -> torch.Tensor:
     """The authors' array(s) of our parameter ``name`` in our layout: dense kernels transposed, conv kernels
-    HWIO -> OIHW, the actor's mean and std layers stacked, the RSSM's padded action rows dropped."""
+    HWIO (transposed convs HWOI) -> OIHW (IOHW), the actor's mean and std layers stacked, the MWM RSSM's padded
+    action rows dropped; with ``embed_grid`` (DreamerV2's (channels, side) CNN embedding), the posterior's
+    embedding inputs reordered from TensorFlow's (h, w, c) flattening to ours (c, h, w)."""
     parts = []
     for array in arrays:
         array = np.asarray(array, np.float32)
@@ -236,21 +337,40 @@ def to_ours(name: str, arrays: list[np.ndarray], like: torch.Tensor) -> torch.Te
         parts.append(array)
     array = np.concatenate(parts, 0) if len(parts) > 1 else parts[0]
     if name.endswith("rssm.img_in.weight"):
-        array = array[:, : like.shape[1]]  # their input: stoch, then the action padded to 50 entries
+        array = array[:, : like.shape[1]]  # MWM's input: stoch, then the action padded to 50 entries
+    if embed_grid is not None and name.endswith("rssm.obs_out.0.weight"):
+        channels, side = embed_grid
+        deter = array.shape[1] - channels * side * side
+        embed = array[:, deter:].reshape(-1, side, side, channels).transpose(0, 3, 1, 2).reshape(array.shape[0], -1)
+        array = np.concatenate([array[:, :deter], embed], 1)
     if tuple(array.shape) != tuple(like.shape):
         raise ValueError(f"{name}: the authors' {tuple(array.shape)} does not fit our {tuple(like.shape)}")
     return torch.from_numpy(np.ascontiguousarray(array))
 
 
-def authors_tensors(policy: MWMPolicy, arrays: dict[str, np.ndarray], prefix: str) -> dict[str, torch.Tensor]:
+def algo_of(policy: DreamerPolicy) -> str:
+    """``"mwm"`` or ``"dreamerv2"``."""
+    return "mwm" if isinstance(policy, MWMPolicy) else "dreamerv2"
+
+
+def embed_grid(policy: DreamerPolicy) -> tuple[int, int] | None:
+    """DreamerV2's CNN embedding as (channels, side); ``None`` for MWM."""
+    if algo_of(policy) == "mwm":
+        return None
+    channels = 8 * policy.config.cnn_depth
+    return channels, int(round((policy.world_model.encoder.out_dim / channels) ** 0.5))
+
+
+def authors_tensors(policy: DreamerPolicy, arrays: dict[str, np.ndarray], prefix: str) -> dict[str, torch.Tensor]:
     """Every parameter of ``policy`` from the authors' arrays under ``prefix`` (e.g. ``"weights/init/"``)."""
+    algo, grid = algo_of(policy), embed_grid(policy)
     return {
-        name: to_ours(name, [arrays[prefix + tf] for tf in authors_names(name)], p)
+        name: to_ours(name, [arrays[prefix + tf] for tf in authors_names(name, algo)], p, grid)
         for name, p in policy.named_parameters()
     }
 
 
-def load_authors_weights(policy: MWMPolicy, arrays: dict[str, np.ndarray], prefix: str = "weights/init/") -> None:
+def load_authors_weights(policy: DreamerPolicy, arrays: dict[str, np.ndarray], prefix: str = "weights/init/") -> None:
     """Set every parameter of ``policy`` (the target critic's too) to the authors' weights."""
     weights = authors_tensors(policy, arrays, prefix)
     with torch.no_grad():
@@ -273,13 +393,13 @@ def draw_queues(arrays: dict[str, np.ndarray]) -> dict[str, list[np.ndarray]]:
 
 
 @contextlib.contextmanager
-def replayed_draws(policy: MWMPolicy, queues: dict[str, list[np.ndarray]]) -> Iterator[None]:
+def replayed_draws(policy: DreamerPolicy, queues: dict[str, list[np.ndarray]]) -> Iterator[None]:
     """Within the block, our three samplers take the authors' draws, in order, from ``queues``."""
     original_rand, original_rand_like = torch.rand, torch.rand_like
     original_one_hot = rssm_module.sample_one_hot_straight_through
     original_rsample = TruncatedNormal.rsample
-    autoencoder = policy.autoencoder
-    original_mask = autoencoder.random_mask
+    autoencoder = getattr(policy, "autoencoder", None)
+    original_mask = autoencoder.random_mask if autoencoder is not None else None
 
     def pop(site: str) -> torch.Tensor:
         if not queues.get(site):
@@ -316,13 +436,15 @@ def replayed_draws(policy: MWMPolicy, queues: dict[str, list[np.ndarray]]) -> It
         with rand_returns(pop("trunc_normal")[0].to(self.loc.dtype)):
             return original_rsample(self)
 
-    autoencoder.random_mask = random_mask
+    if autoencoder is not None:
+        autoencoder.random_mask = random_mask
     rssm_module.sample_one_hot_straight_through = one_hot
     TruncatedNormal.rsample = rsample
     try:
         yield
     finally:
-        autoencoder.random_mask = original_mask
+        if autoencoder is not None:
+            autoencoder.random_mask = original_mask
         rssm_module.sample_one_hot_straight_through = original_one_hot
         TruncatedNormal.rsample = original_rsample
         torch.rand, torch.rand_like = original_rand, original_rand_like
@@ -346,7 +468,7 @@ def torch_batch(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, torch.T
 
 
 @contextlib.contextmanager
-def _captured(policy: MWMPolicy, store: dict[str, torch.Tensor]) -> Iterator[None]:
+def _captured(policy: DreamerPolicy, store: dict[str, torch.Tensor]) -> Iterator[None]:
     """Record, while in the block, what the authors' side records: gradients before clipping, the RSSM's
     filtering, the imagined rollout, the normalised rewards and the lambda-returns."""
     names = {id(p): n for n, p in policy.named_parameters()}
@@ -394,21 +516,25 @@ def _captured(policy: MWMPolicy, store: dict[str, torch.Tensor]) -> Iterator[Non
 
 
 def run_updates(
-    policy: MWMPolicy, arrays: dict[str, np.ndarray], iterations: int, record: set[int]
+    policy: DreamerPolicy, arrays: dict[str, np.ndarray], iterations: int, record: set[int]
 ) -> dict[int, dict[str, torch.Tensor]]:
-    """Our ``iterations`` updates on the authors' batches and draws: per iteration an AE update on the AE batch,
-    then a world-model and an actor-critic update on the world-model batch (the authors' ``train_mae``, then
-    ``train``). Returns, per recorded iteration, what the authors' side records, under the same keys."""
+    """Our ``iterations`` updates on the authors' batches and draws: per iteration (MWM) an AE update on the AE
+    batch, then a world-model and an actor-critic update on the world-model batch (the authors' ``train_mae``,
+    then ``train``). Returns, per recorded iteration, what the authors' side records, under the same keys."""
     queues = draw_queues(arrays)
     batch = torch_batch(arrays, "batch/")
-    ae = torch_batch(arrays, "mae_batch/")
-    frames, ae_reward = ae["observation"].flatten(0, 1), ae["reward"].flatten()
+    mwm = algo_of(policy) == "mwm"
+    if mwm:
+        ae = torch_batch(arrays, "mae_batch/")
+        frames, ae_reward = ae["observation"].flatten(0, 1), ae["reward"].flatten()
     results: dict[int, dict[str, torch.Tensor]] = {}
     with replayed_draws(policy, queues):
         for iteration in range(iterations):
             store: dict[str, torch.Tensor] = {}
             with _captured(policy, store):
-                metrics = {f"ae/{k}": v for k, v in policy.autoencoder_update(frames, ae_reward).items()}
+                metrics = {}
+                if mwm:
+                    metrics |= {f"ae/{k}": v for k, v in policy.autoencoder_update(frames, ae_reward).items()}
                 post, wm = policy.world_model_update(batch)
                 metrics |= {f"wm/{k}": v for k, v in wm.items()}
                 metrics |= {f"ac/{k}": v for k, v in policy.behavior_update(post).items()}
@@ -445,7 +571,12 @@ METRICS = {
     "ac/critic_grad_norm": "ac/critic_grad_norm",
     "ac/reward_magnitude": "ac/reward_magnitude",
 }
-"""Our update metrics and the authors' of the same term."""
+"""Our update metrics and the MWM authors' of the same term."""
+DREAMERV2_METRICS = {
+    **{k: v for k, v in METRICS.items() if not k.startswith("ae/") and k != "wm/reconstruction_loss"},
+    "wm/reconstruction_loss": "wm/image_loss",
+}
+"""Our DreamerV2 update metrics and danijar/dreamerv2's of the same term."""
 
 
 INTERMEDIATES = (
@@ -471,11 +602,34 @@ def _row(term: str, ours: torch.Tensor, theirs: np.ndarray) -> dict:
     return row
 
 
-def compare(policy: MWMPolicy, ours: dict[int, dict[str, torch.Tensor]], arrays: dict[str, np.ndarray]) -> list[dict]:
+def _authors_metrics(arrays: dict[str, np.ndarray], prefix: str, algo: str) -> dict[str, float]:
+    """The authors' metrics of one iteration under our names. DreamerV2's Gaussian heads (decoder, reward,
+    critic) report negative log-likelihoods; ours leave out their constant, ½ log 2π a dimension, which is
+    taken off theirs here."""
+    names = METRICS if algo == "mwm" else DREAMERV2_METRICS
+    values = {ours: float(arrays[prefix + "metric/" + theirs]) for ours, theirs in names.items()}
+    if algo == "dreamerv2":
+        constant = 0.5 * math.log(2 * math.pi)
+        pixels = int(np.prod(arrays["batch/image"].shape[2:]))
+        values["wm/reconstruction_loss"] -= constant * pixels
+        values["wm/reward_loss"] -= constant
+        values["wm/model_loss"] -= constant * (pixels + 1)
+        if prefix + "ac/weight" in arrays:  # the critic's loss is weighted by the cumulative discount
+            values["ac/critic_loss"] -= constant * float(np.asarray(arrays[prefix + "ac/weight"])[:-1].mean())
+        else:
+            del values["ac/critic_loss"]
+    return values
+
+
+def compare(
+    policy: DreamerPolicy, ours: dict[int, dict[str, torch.Tensor]], arrays: dict[str, np.ndarray]
+) -> list[dict]:
     """A row per term and recorded iteration: both sides' values (scalars) or norms (tensors), the absolute and
-    relative (to the authors') L2 error. Terms: every metric of :data:`METRICS`, the intermediate tensors, every
-    parameter's gradient (where the authors' side kept them) and every weight after the iteration."""
+    relative (to the authors') L2 error. Terms: every metric of :data:`METRICS` (MWM) or
+    :data:`DREAMERV2_METRICS`, the intermediate tensors, every parameter's gradient (where the authors' side kept
+    them) and every weight after the iteration."""
     rows = []
+    algo, grid = algo_of(policy), embed_grid(policy)
     likes = dict(policy.named_parameters())  # the target critic's too
     for iteration, store in sorted(ours.items()):
         prefix = f"it{iteration}/"
@@ -483,11 +637,9 @@ def compare(policy: MWMPolicy, ours: dict[int, dict[str, torch.Tensor]], arrays:
         def found(key: str, prefix: str = prefix) -> bool:
             return prefix + key in arrays
 
-        for mine, theirs in METRICS.items():
-            if f"metric/{mine}" in store and found(f"metric/{theirs}"):
-                rows.append(
-                    {"iteration": iteration, **_row(mine, store[f"metric/{mine}"], arrays[prefix + f"metric/{theirs}"])}
-                )
+        for mine, theirs in _authors_metrics(arrays, prefix, algo).items():
+            if f"metric/{mine}" in store:
+                rows.append({"iteration": iteration, **_row(mine, store[f"metric/{mine}"], np.float64(theirs))})
         # The authors' actor entropy and target-critic mean are over states 0..H-2 and 0..H.
         derived = {
             "ac/actor_entropy": (store["ac/entropy"][:-1].mean(), "metric/ac/actor_ent"),
@@ -497,17 +649,19 @@ def compare(policy: MWMPolicy, ours: dict[int, dict[str, torch.Tensor]], arrays:
         derived |= {key: (store[key], key) for key in INTERMEDIATES}
         for term, (value, key) in derived.items():
             if found(key):  # a record may keep the intermediate tensors of some iterations only
-                rows.append({"iteration": iteration, **_row(term, value, arrays[prefix + key])})
+                theirs = np.asarray(arrays[prefix + key])
+                if term == "wm/embed" and grid is not None:  # TensorFlow flattens the CNN's output (h, w, c)
+                    channels, side = grid
+                    theirs = theirs.reshape(*theirs.shape[:-1], side, side, channels)
+                    theirs = np.moveaxis(theirs, -1, -3).reshape(*theirs.shape[:-3], -1)
+                rows.append({"iteration": iteration, **_row(term, value, theirs)})
         for name, like in likes.items():
-            tf_names = authors_names(name)
-            if all(found(f"grads/{n}") for n in tf_names) and f"grads/{name}" in store:
-                theirs = to_ours(name, [arrays[prefix + f"grads/{n}"] for n in tf_names], like)
-                rows.append({"iteration": iteration, **_row(f"grad/{name}", store[f"grads/{name}"], theirs.numpy())})
-            if all(found(f"weights/{n}") for n in tf_names):
-                theirs = to_ours(name, [arrays[prefix + f"weights/{n}"] for n in tf_names], like)
-                rows.append(
-                    {"iteration": iteration, **_row(f"weight/{name}", store[f"weights/{name}"], theirs.numpy())}
-                )
+            tf_names = authors_names(name, algo)
+            for kind, key in (("grad", "grads"), ("weight", "weights")):
+                if all(found(f"{key}/{n}") for n in tf_names) and f"{key}/{name}" in store:
+                    theirs = to_ours(name, [arrays[prefix + f"{key}/{n}"] for n in tf_names], like, grid)
+                    row = _row(f"{kind}/{name}", store[f"{key}/{name}"], theirs.numpy())
+                    rows.append({"iteration": iteration, **row})
     return rows
 
 
@@ -529,11 +683,13 @@ def cause_of(term: str) -> str | None:
 
 
 def check(arrays: dict[str, np.ndarray], config: MWMConfig | None = None) -> list[dict]:
-    """Our side on the authors' record (``config``: the record's size's :func:`check_config`): :func:`compare`'s
-    rows, each above :data:`TOLERANCE` with its ``cause`` (``"unexplained"`` where none is known)."""
+    """Our side on the authors' record (``config``: the record's size and method's :func:`check_config`):
+    :func:`compare`'s rows, each above :data:`TOLERANCE` with its ``cause`` (``"unexplained"`` where none is
+    known)."""
     spec = json.loads(str(arrays["meta/spec"]))
+    algo = spec.get("code", "mwm")
     torch.manual_seed(spec["weights_seed"])  # our own initialisation, overwritten by theirs
-    policy = build_policy(config or check_config(spec["size"]))
+    policy = build_policy(config or check_config(spec["size"], algo), algo)
     load_authors_weights(policy, arrays)
     ours = run_updates(policy, arrays, spec["iterations"], set(spec["record"]))
     rows = compare(policy, ours, arrays)

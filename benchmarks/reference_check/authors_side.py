@@ -1,16 +1,18 @@
-"""The authors' side of the reference check: their TensorFlow MWM, run on a fixed batch with injected draws.
+"""The authors' side of the reference check: their TensorFlow code, run on a fixed batch with injected draws.
 
 Runs in a TensorFlow venv of its own (``benchmarks/reference_check/setup_tf.sh``), never in the project's:
 
-    MWM_SRC=<clone of younggyoseo/MWM>/mwm <tf venv>/bin/python benchmarks/reference_check/authors_side.py \\
+    AUTHORS_SRC=<clone of younggyoseo/MWM>/mwm <tf venv>/bin/python benchmarks/reference_check/authors_side.py \\
         SPEC.json OUT.npz
 
-``SPEC.json`` is written by ``benchmarks/reference_check/run.py`` from one of our configs: the authors' config
-overrides (``tf_config``), the batch shapes, the seeds and the iterations to record. The authors' files are
-used as they are; what TensorFlow 2.15 no longer has, or what only a stand-in needs, is patched at run time:
+``SPEC.json`` is written by ``benchmarks/reference_check/run.py`` from one of our configs: which code
+(``"mwm"``: the MWM authors' ``younggyoseo/MWM``; ``"dreamerv2"``: ``danijar/dreamerv2``, the code the DreamerV2
+baseline follows), its config overrides (``tf_config``), the batch shapes, the seeds and the iterations to
+record; ``AUTHORS_SRC`` is the folder of that code's ``agent.py``. The authors' files are used as they are;
+what TensorFlow 2.15 no longer has, or what only a stand-in needs, is patched at run time:
 
 - ``gym`` and ``albumentations`` (imported by ``common/envs.py`` and ``common/replay.py``, unused in training):
-  stand-in modules;
+  stand-in modules (``gym`` with a ``spaces.Box``);
 - ``tensorflow.keras.mixed_precision.experimental`` (gone since Keras 2.11): an alias of the module;
 - ``tf.optimizers.Adam``: Keras' legacy Adam, which is TensorFlow 2.6's;
 - the three random draws (the AE's masking noise, the RSSM's categorical samples, the actor's truncated-normal
@@ -18,7 +20,7 @@ used as they are; what TensorFlow 2.15 no longer has, or what only a stand-in ne
   uniform draw itself, categorical samples by Gumbel-max over uniforms (the class drawn is saved), action
   samples by the inverse CDF (its uniform is saved).
 
-Each training iteration is the authors' ``train_mae``, ``WorldModel.train`` and ``ActorCritic.train``, eager
+Each training iteration is the authors' ``train_mae`` (MWM only), ``WorldModel.train`` and ``ActorCritic.train``, eager
 (``run_functions_eagerly``, the authors' ``jit: False``), in float32. The npz holds the initial weights (by
 module path), the batches, the draws, and for the recorded iterations every metric, the gradient of every
 variable (before clipping), the weights after the iteration and the intermediate tensors (posterior and prior
@@ -38,7 +40,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 logging.getLogger().setLevel("ERROR")
 import numpy as np  # noqa: E402
 
-SRC = os.environ.get("MWM_SRC") or sys.exit("set MWM_SRC to the mwm/ folder of a clone of younggyoseo/MWM")
+SRC = os.environ.get("AUTHORS_SRC") or sys.exit("set AUTHORS_SRC to the folder of the authors' agent.py")
 sys.path.insert(0, SRC)
 
 
@@ -95,7 +97,6 @@ class Draws:
 
 
 DRAWS = Draws(0)
-_original_masking = common.MaskedViTEncoder.random_tube_masking
 
 
 def _masking(self, x, mask_ratio, T):
@@ -124,7 +125,9 @@ def _truncated_normal_sample(self, n, seed=None):
     return tf.clip_by_value(loc + scale * tf.math.ndtri(a + u * (b - a)), low, high)
 
 
-common.MaskedViTEncoder.random_tube_masking = _masking
+if hasattr(common, "MaskedViTEncoder"):  # MWM's code
+    _original_masking = common.MaskedViTEncoder.random_tube_masking
+    common.MaskedViTEncoder.random_tube_masking = _masking
 tfd.OneHotCategorical._sample_n = _one_hot_sample
 tfd.TruncatedNormal._sample_n = _truncated_normal_sample
 
@@ -168,8 +171,10 @@ def main() -> None:
     DRAWS.rng = np.random.RandomState(spec["noise_seed"])
     tf.keras.utils.set_random_seed(spec["weights_seed"])  # Keras' initialisers draw their seeds from `random`
 
+    mwm = spec["code"] == "mwm"
     configs = yaml.safe_load((pathlib.Path(SRC) / "configs.yaml").read_text())
-    config = common.Config(configs["defaults"]).update(configs["metaworld"]).update(spec["tf_config"])
+    config = common.Config(configs["defaults"])
+    config = (config.update(configs["metaworld"]) if mwm else config).update(spec["tf_config"])
     size, action_dim = config.render_size[0], spec["action_dim"]
     obs_space = {
         "image": _Box(0, 255, (size, size, 3), np.uint8),
@@ -180,27 +185,32 @@ def main() -> None:
     }
     act_space = {"action": _Box(-np.ones(action_dim, np.float32), np.ones(action_dim, np.float32))}
     batch = make_batch(config.dataset.batch, config.dataset.length, size, action_dim, spec["batch_seed"])
-    mae_batch = make_batch(
-        config.mae_dataset.batch, config.mae_dataset.length, size, action_dim, spec["batch_seed"] + 1
-    )
     data = {k: tf.convert_to_tensor(v) for k, v in batch.items()}
-    mae_data = {k: tf.convert_to_tensor(v) for k, v in mae_batch.items()}
+    if mwm:
+        mae_batch = make_batch(
+            config.mae_dataset.batch, config.mae_dataset.length, size, action_dim, spec["batch_seed"] + 1
+        )
+        mae_data = {k: tf.convert_to_tensor(v) for k, v in mae_batch.items()}
 
     agent = agent_module.Agent(config, obs_space, act_space, common.Counter(0))
     wm, ac = agent.wm, agent._task_behavior
     # Build every variable with one forward pass (no update), then forget its draws.
-    wm.loss_mae(mae_data)
-    _, _, outs, _ = wm.loss(data, ac.actor)
+    if mwm:
+        wm.loss_mae(mae_data)
+        _, _, outs, _ = wm.loss(data, ac.actor)
+    else:
+        _, _, outs, _ = wm.loss(data)
     seq = wm.imagine(ac.actor, outs["post"], data["is_terminal"], config.imag_horizon)
     ac.critic(seq["feat"])
     ac._target_critic(seq["feat"])
     DRAWS.log.clear()
+    if mwm:
+        networks = {"mae_encoder": wm.mae_encoder, "mae_decoder": wm.mae_decoder, "rssm": wm.rssm}
+        networks |= {"wm_vit_encoder": wm.wm_vit_encoder, "wm_vit_decoder": wm.wm_vit_decoder}
+    else:
+        networks = {"encoder": wm.encoder, "rssm": wm.rssm}
     groups = {
-        "mae_encoder": wm.mae_encoder,
-        "mae_decoder": wm.mae_decoder,
-        "rssm": wm.rssm,
-        "wm_vit_encoder": wm.wm_vit_encoder,
-        "wm_vit_decoder": wm.wm_vit_decoder,
+        **networks,
         **{f"heads_{k}": v for k, v in wm.heads.items()},
         "actor": ac.actor,
         "critic": ac.critic,
@@ -211,7 +221,8 @@ def main() -> None:
     assert len(names) == len(named), "two module paths for one variable"
     record: dict[str, np.ndarray] = {f"weights/init/{n}": v.numpy() for n, v in named}
     record.update({f"batch/{k}": v for k, v in batch.items()})
-    record.update({f"mae_batch/{k}": v for k, v in mae_batch.items()})
+    if mwm:
+        record.update({f"mae_batch/{k}": v for k, v in mae_batch.items()})
 
     # Capture each optimiser's gradients (before clipping) and the intermediate tensors of each update.
     captured: dict[str, np.ndarray] = {}
@@ -233,8 +244,8 @@ def main() -> None:
     common.Optimizer.__call__ = optimizer_call
     original_loss, original_target = wm.loss, ac.target
 
-    def loss(data, actor, state=None, training=False):
-        model_loss, last, outs, metrics = original_loss(data, actor, state, training)
+    def loss(*args, **kwargs):
+        model_loss, last, outs, metrics = original_loss(*args, **kwargs)
         captured.update(
             {
                 "wm/embed": outs["embed"].numpy(),
@@ -265,13 +276,14 @@ def main() -> None:
     for iteration in range(spec["iterations"]):
         captured.clear()
         metrics = {}
-        metrics.update({f"ae/{k}": float(v) for k, v in agent.train_mae(mae_data).items()})
-        _, outs, mets = wm.train(data, ac.actor)
+        if mwm:
+            metrics.update({f"ae/{k}": float(v) for k, v in agent.train_mae(mae_data).items()})
+        _, outs, mets = wm.train(data, ac.actor) if mwm else wm.train(data)
         metrics.update({f"wm/{k}": float(v) for k, v in mets.items()})
         reward = lambda seq: wm.heads["reward"](seq["feat"]).mode()  # noqa: E731  (as Agent.train)
         mets = ac.train(wm, outs["post"], data["is_terminal"], reward)
         metrics.update({f"ac/{k}": float(v) for k, v in mets.items()})
-        metrics["ac/reward_magnitude"] = float(ac.ext_rewnorm.mag.numpy())
+        metrics["ac/reward_magnitude"] = float((ac.ext_rewnorm if mwm else ac.rewnorm).mag.numpy())
         if iteration in spec["record"]:
             prefix = f"it{iteration}/"
             record.update({prefix + k: np.float64(v) for k, v in (("metric/" + k, v) for k, v in metrics.items())})

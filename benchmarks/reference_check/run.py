@@ -1,24 +1,25 @@
-"""The reference check: our MWM against the authors' TensorFlow code, term by term, at ``tiny`` and ``small`` size.
+"""The reference check: our MWM and DreamerV2 against the TensorFlow code they follow, term by term.
 
     bash benchmarks/reference_check/setup_tf.sh                        # once: .venv-tf beside .venv
-    git clone https://github.com/younggyoseo/MWM ../MWM                # the authors' code
-    python benchmarks/reference_check/run.py --authors-src ../MWM/mwm  # both sizes, 10 iterations
-    python benchmarks/reference_check/run.py --authors-src ../MWM/mwm --sizes tiny \
-        --golden tests/data/reference_tiny.npz                         # and the tests' record
+    git clone https://github.com/younggyoseo/MWM ../MWM                # the MWM authors' code
+    git clone https://github.com/danijar/dreamerv2 ../dreamerv2        # DreamerV2's
+    python benchmarks/reference_check/run.py --mwm-src ../MWM/mwm --dreamerv2-src ../dreamerv2/dreamerv2
+    python benchmarks/reference_check/run.py --algos mwm --mwm-src ../MWM/mwm --sizes tiny \
+        --golden tests/data/reference_mwm_tiny.npz                     # and the tests' record
     python benchmarks/reference_check/run.py --table-only              # table.md from the records
 
-For each size, the authors' side (``authors_side.py``, in the TensorFlow venv) builds their agent from the
-config our :func:`sb3_mwm.reference.authors_config` writes, initialises it, and runs ``--iterations`` updates
-of the AE, the world model and the actor-critic on a fixed random batch with injected draws, in float32. Our
-side then takes those initial weights, batches and draws (:mod:`sb3_mwm.reference`) and runs the same updates.
-Every term is compared: the update metrics (losses, KL, entropies, gradient norms), the RSSM's embeddings,
-logits, samples and states over the window, the imagined features, actions, rewards and lambda-returns, the
-gradient of every parameter (first and second iteration) and every weight after the first, second and last
-iteration. Writes ``records/<size>.json`` (per term both sides' values or norms, ``abs_error``,
-``rel_error``, and a ``cause`` for each ``rel_error`` above ``1e-4``) and ``table.md``.
+For each method and size (``tiny``, ``small``), the authors' side (``authors_side.py``, in the TensorFlow venv)
+builds their agent from the config :mod:`sb3_mwm.reference` writes for ours, initialises it, and runs
+``--iterations`` updates of the AE (MWM), the world model and the actor-critic on a fixed random batch with
+injected draws, in float32. Our side then takes those initial weights, batches and draws and runs the same
+updates. Every term is compared: the update metrics (losses, KL, entropies, gradient norms), the RSSM's
+embeddings, logits, samples and states over the window, the imagined features, actions, rewards and
+lambda-returns, the gradient of every parameter (first and second iteration) and every weight after the
+first, second and last iteration. Writes ``records/<method>_<size>.json`` (per term both sides' values or
+norms, ``abs_error``, ``rel_error``, and a ``cause`` for each ``rel_error`` above ``1e-4``) and ``table.md``.
 
-``--golden`` also writes the authors' side of that size in a compact form, for ``tests/test_reference.py``,
-which checks our side against it on every commit without TensorFlow.
+``--golden`` also writes the authors' side of that method and size in a compact form, for
+``tests/test_reference.py``, which checks our side against it on every commit without TensorFlow.
 """
 
 from __future__ import annotations
@@ -35,9 +36,19 @@ import numpy as np
 import torch
 
 from sb3_mwm.benchmarking import provenance, write_record
-from sb3_mwm.reference import ACTION_DIM, SIZES, TOLERANCE, authors_config, check, check_config
+from sb3_mwm.reference import (
+    ACTION_DIM,
+    ALGOS,
+    SIZES,
+    TOLERANCE,
+    authors_config,
+    authors_config_dreamerv2,
+    check,
+    check_config,
+)
 
 HERE = pathlib.Path(__file__).resolve().parent
+NAMES = {"mwm": "MWM against younggyoseo/MWM", "dreamerv2": "DreamerV2 against danijar/dreamerv2"}
 
 
 def golden_key(key: str) -> bool:
@@ -53,25 +64,29 @@ def golden_key(key: str) -> bool:
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     parser.add_argument("--sizes", nargs="+", default=["tiny", "small"], choices=sorted(SIZES))
-    parser.add_argument("--authors-src", default=os.environ.get("MWM_SRC"), help="the mwm/ folder of their clone")
+    parser.add_argument("--mwm-src", help="the mwm/ folder of a clone of younggyoseo/MWM")
+    parser.add_argument("--dreamerv2-src", help="the dreamerv2/ folder of a clone of danijar/dreamerv2")
     parser.add_argument("--tf-python", default=str(HERE.parents[1] / ".venv-tf" / "bin" / "python"))
     parser.add_argument("--iterations", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0, help="the authors' initialisation, the batch and the draws")
-    parser.add_argument("--authors-npz", default=None, help="reuse this authors' record (one size) instead of TF")
-    parser.add_argument("--golden", default=None, help="also write the authors' side here, compact (one size)")
+    parser.add_argument("--authors-npz", default=None, help="reuse this authors' record (one run) instead of TF")
+    parser.add_argument("--golden", default=None, help="also write the authors' side here, compact (one run)")
     parser.add_argument("--out", default="benchmarks/results/reference_check")
     parser.add_argument("--table-only", action="store_true")
     return parser.parse_args(argv)
 
 
-def spec_for(size: str, iterations: int, seed: int) -> dict:
-    """The authors' side's input: their config overrides, the seeds, what to record."""
-    config = check_config(size)
+def spec_for(algo: str, size: str, iterations: int, seed: int) -> dict:
+    """The authors' side's input: which code, its config overrides, the seeds, what to record."""
+    config = check_config(size, algo)
     record = sorted({0, 1, iterations - 1} & set(range(iterations)))
+    tf_config = authors_config(config, SIZES[size]["ae_batch"]) if algo == "mwm" else authors_config_dreamerv2(config)
     return {
+        "code": algo,
         "size": size,
-        "tf_config": authors_config(config, SIZES[size]["ae_batch"]),
+        "tf_config": tf_config,
         "action_dim": ACTION_DIM,
         "weights_seed": seed,
         "batch_seed": seed,
@@ -85,12 +100,13 @@ def spec_for(size: str, iterations: int, seed: int) -> dict:
 def run_authors(spec: dict, authors_src: str, tf_python: str, out: pathlib.Path) -> None:
     """The authors' side in its own venv (a subprocess): writes ``out``."""
     if not authors_src or not (pathlib.Path(authors_src) / "agent.py").exists():
-        raise SystemExit("--authors-src must be the mwm/ folder of a clone of younggyoseo/MWM (it holds agent.py)")
+        option = "--mwm-src" if spec["code"] == "mwm" else "--dreamerv2-src"
+        raise SystemExit(f"{option} must be the folder of the authors' agent.py (see this script's help)")
     if not pathlib.Path(tf_python).exists():
         raise SystemExit(f"no TensorFlow venv at {tf_python}: bash benchmarks/reference_check/setup_tf.sh")
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as file:
         json.dump(spec, file)
-    env = {**os.environ, "MWM_SRC": str(pathlib.Path(authors_src).resolve())}
+    env = {**os.environ, "AUTHORS_SRC": str(pathlib.Path(authors_src).resolve())}
     subprocess.run([tf_python, str(HERE / "authors_side.py"), file.name, str(out)], check=True, env=env)
     os.unlink(file.name)
 
@@ -113,7 +129,8 @@ def table(records: list[dict]) -> str:
     for record in records:
         iterations = sorted({row["iteration"] for row in record["rows"]})
         lines += [
-            f"### `{record['size']}` ({record['parameters']} parameters, {record['spec']['iterations']} iterations)",
+            f"### {NAMES[record.get('algo', 'mwm')]}, `{record['size']}` ({record['parameters']} parameters, "
+            f"{record['spec']['iterations']} iterations)",
             "",
             "| term | " + " | ".join(f"rel. error after update {i + 1}" for i in iterations) + " |",
             "|---|" + "---|" * len(iterations),
@@ -142,13 +159,13 @@ def write_table(out: pathlib.Path) -> str:
     first = records[0]
     text = "\n".join(
         [
-            "# Reference check: our MWM against the authors' TensorFlow code",
+            "# Reference check: our MWM and DreamerV2 against the TensorFlow code they follow",
             "",
             "The same initial weights, batch and random draws on both sides, float32; each row the largest relative "
             "L2 error of its terms (metrics: the value; tensors: the norm of the difference over the authors' norm). "
             f"TensorFlow {first['tf_version']}, torch {first['versions']['torch']}, {first['cpu_model']}. "
-            "Rebuild: `python benchmarks/reference_check/run.py --authors-src <clone of younggyoseo/MWM>/mwm` "
-            "(commands and configs in `records/`).",
+            "Rebuild: `python benchmarks/reference_check/run.py --mwm-src <clone of younggyoseo/MWM>/mwm "
+            "--dreamerv2-src <clone of danijar/dreamerv2>/dreamerv2` (commands and configs in `records/`).",
             "",
             table(records),
         ]
@@ -163,41 +180,44 @@ def main(argv=None) -> None:
     if args.table_only:
         print(write_table(out))
         return
-    if (args.golden or args.authors_npz) and len(args.sizes) != 1:
-        raise SystemExit("--golden and --authors-npz take one size")
+    if (args.golden or args.authors_npz) and len(args.sizes) * len(args.algos) != 1:
+        raise SystemExit("--golden and --authors-npz take one method and one size")
     torch.set_num_threads(1)
     record_start = provenance("benchmarks/reference_check/run.py", argv, "cpu", None, "none")
-    for size in args.sizes:
-        spec = spec_for(size, args.iterations, args.seed)
-        with tempfile.TemporaryDirectory() as folder:
-            path = pathlib.Path(args.authors_npz or pathlib.Path(folder) / f"authors_{size}.npz")
-            if not args.authors_npz:
-                run_authors(spec, args.authors_src, args.tf_python, path)
-            arrays = dict(np.load(path))
-        rows = check(arrays)
-        parameters = int(sum(np.asarray(v).size for k, v in arrays.items() if k.startswith("weights/init/")))
-        record = {
-            "size": size,
-            "spec": json.loads(str(arrays["meta/spec"])),
-            "tf_version": str(arrays["meta/tf_version"]),
-            "parameters": parameters,
-            "tolerance": TOLERANCE,
-            **record_start,
-            "config": check_config(size).__dict__,
-            "max_rel_error": max(row["rel_error"] for row in rows),
-            "unexplained": [row["term"] for row in rows if row.get("cause") == "unexplained"],
-            "rows": rows,
-        }
-        write_record(out / "records" / f"{size}.json", record)
-        print(
-            f"{size}: {len(rows)} terms, largest relative error {record['max_rel_error']:.2e}, "
-            f"{len(record['unexplained'])} unexplained above {TOLERANCE:.0e}"
-        )
-        if args.golden:
-            golden = {k: v for k, v in arrays.items() if golden_key(k)}
-            pathlib.Path(args.golden).parent.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(args.golden, **golden)
-            print(f"wrote {args.golden} ({pathlib.Path(args.golden).stat().st_size / 1e6:.1f} MB)")
+    sources = {"mwm": args.mwm_src, "dreamerv2": args.dreamerv2_src}
+    for algo in args.algos:
+        for size in args.sizes:
+            spec = spec_for(algo, size, args.iterations, args.seed)
+            with tempfile.TemporaryDirectory() as folder:
+                path = pathlib.Path(args.authors_npz or pathlib.Path(folder) / f"authors_{algo}_{size}.npz")
+                if not args.authors_npz:
+                    run_authors(spec, sources[algo], args.tf_python, path)
+                arrays = dict(np.load(path))
+            rows = check(arrays)
+            parameters = int(sum(np.asarray(v).size for k, v in arrays.items() if k.startswith("weights/init/")))
+            record = {
+                "algo": algo,
+                "size": size,
+                "spec": json.loads(str(arrays["meta/spec"])),
+                "tf_version": str(arrays["meta/tf_version"]),
+                "parameters": parameters,
+                "tolerance": TOLERANCE,
+                **record_start,
+                "config": check_config(size, algo).__dict__,
+                "max_rel_error": max(row["rel_error"] for row in rows),
+                "unexplained": [row["term"] for row in rows if row.get("cause") == "unexplained"],
+                "rows": rows,
+            }
+            write_record(out / "records" / f"{algo}_{size}.json", record)
+            print(
+                f"{algo} {size}: {len(rows)} terms, largest relative error {record['max_rel_error']:.2e}, "
+                f"{len(record['unexplained'])} unexplained above {TOLERANCE:.0e}"
+            )
+            if args.golden:
+                golden = {k: v for k, v in arrays.items() if golden_key(k)}
+                pathlib.Path(args.golden).parent.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(args.golden, **golden)
+                print(f"wrote {args.golden} ({pathlib.Path(args.golden).stat().st_size / 1e6:.1f} MB)")
     print(write_table(out))
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 
 import torch
 from torch import nn
@@ -38,16 +39,23 @@ class Actor(nn.Module):
     def __init__(self, feature: int, action_dim: int, config: MWMConfig):
         super().__init__()
         self.net = MLP(feature, 2 * action_dim, config.units, config.mlp_layers)
+        # The authors' two output layers, mean and std, as one: the mean's rows initialised at
+        # config.head_out_scale, the std's at Keras' Glorot default, each with its own fan (units, action_dim).
+        out = self.net.out
+        with torch.no_grad():
+            for rows, scale in ((slice(0, action_dim), config.head_out_scale), (slice(action_dim, None), 1.0)):
+                limit = math.sqrt(3.0 * scale / ((out.in_features + action_dim) / 2))
+                out.weight[rows].uniform_(-limit, limit)
         self.min_std, self.max_std = config.actor_min_std, config.actor_max_std
-        self.dreamerv2_std = config.actor_std_form == "dreamerv2"
+        self.dreamerv2 = config.actor_std_form == "dreamerv2"
 
     def forward(self, feature: torch.Tensor) -> TruncatedNormal:
         mean, std = self.net(feature).chunk(2, -1)
-        if self.dreamerv2_std:
+        if self.dreamerv2:
             std = 2.0 * torch.sigmoid(std / 2.0) + self.min_std
         else:
             std = (self.max_std - self.min_std) * torch.sigmoid(std) + self.min_std
-        return TruncatedNormal(torch.tanh(mean), std, -1.0, 1.0)
+        return TruncatedNormal(torch.tanh(mean), std, -1.0, 1.0, clip=1e-6 if self.dreamerv2 else 0.0)
 
 
 class Critic(nn.Module):
@@ -55,7 +63,7 @@ class Critic(nn.Module):
 
     def __init__(self, feature: int, config: MWMConfig):
         super().__init__()
-        self.net = MLP(feature, 1, config.units, config.mlp_layers)
+        self.net = MLP(feature, 1, config.units, config.mlp_layers, config.head_out_scale)
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
         return self.net(feature).squeeze(-1)
@@ -171,9 +179,9 @@ class ActorCritic(nn.Module):
             objective = target[1:] + config.actor_entropy * seq["entropy"][:-1]  # states 0..H-2
             actor_loss = -(weight[:-2] * objective).mean()
         critic_value = self.critic(feature[:-1].detach())
-        # The authors' MSEDist: the squared error, without eq. 10's 1/2 (Adam is invariant to the factor but
-        # for its epsilon and the gradient clip).
-        critic_loss = (weight[:-1] * (critic_value - target.detach()) ** 2).mean()
+        # The authors' MSEDist: the squared error; DreamerV2's unit Gaussian (eq. 10): half of it.
+        factor = 0.5 if config.critic_dist == "gaussian" else 1.0
+        critic_loss = (weight[:-1] * factor * (critic_value - target.detach()) ** 2).mean()
         metrics = {
             "actor_loss": actor_loss.detach(),
             "critic_loss": critic_loss.detach(),

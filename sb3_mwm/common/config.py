@@ -85,6 +85,10 @@ class MWMConfig:
     units: int = 512
     """Width of the reward, discount, actor and critic MLPs."""
     mlp_layers: int = 4
+    head_out_scale: float = 0.1
+    """Initial scale of the reward, discount and critic output layers and the actor's mean: Keras'
+    ``VarianceScaling(scale, "fan_avg", "uniform")`` (the authors' MWM ``outscale: 0.1``; DreamerV2's heads
+    keep Keras' Glorot default, 1.0). The actor's std layer is Glorot in both."""
     discount_head: bool = False
     """Predict episode continuation (RLBench, with early termination)."""
     kl_balance: float = 0.8
@@ -125,8 +129,14 @@ class MWMConfig:
     actor_min_std: float = 0.1
     actor_max_std: float = 1.0
     actor_std_form: str = "mwm"
-    """The actor's std from its raw output x: ``"mwm"`` (max - min) sigmoid(x) + min (the authors' MWM code);
-    ``"dreamerv2"`` 2 sigmoid(x / 2) + min, in (min, min + 2) (danijar/dreamerv2's ``trunc_normal``; max unused)."""
+    """The actor's truncated normal: ``"mwm"`` std (max - min) sigmoid(x) + min from its raw output x (the
+    authors' MWM code, TFP's ``TruncatedNormal``); ``"dreamerv2"`` std 2 sigmoid(x / 2) + min, in (min, min + 2),
+    and samples clipped 1e-6 inside the bounds with a straight-through gradient (danijar/dreamerv2's
+    ``trunc_normal``, its ``TruncNormalDist``; max unused)."""
+    critic_dist: str = "mse"
+    """The critic's loss: ``"mse"`` the squared error to the lambda-return (the authors' MWM ``MSEDist``);
+    ``"gaussian"`` a unit-variance Gaussian's negative log-likelihood, half the squared error (DreamerV2; the
+    paper's eq. 10)."""
     target_update_every: int = 100
     eval_state_mean: bool = True
     """``predict(deterministic=True)`` takes the actor's mode and, with ``True``, the RSSM posterior's mode, so
@@ -138,6 +148,10 @@ class MWMConfig:
 
     # --- Optimisers (all four) ---
     adam_eps: float = 1e-5
+    decay_kernels_only: bool = True
+    """The world-model, actor and critic optimisers decay kernels only (dense matrices and conv filters: the
+    authors' MWM ``wd_pattern: kernel``); ``False`` every weight (DreamerV2's default pattern ``.*``). The AE
+    decays every weight."""
     adam_eps_hat: bool = True
     """Adam's epsilon as TensorFlow adds it (the authors' code): to ``sqrt(v)`` before the bias correction,
     i.e. PyTorch's ``eps / sqrt(1 - beta2^t)`` at step t; ``False``: PyTorch's epsilon."""
@@ -176,6 +190,7 @@ class MWMConfig:
             "reward_dist": ("symlog", "gaussian"),
             "actor_std_form": ("mwm", "dreamerv2"),
             "ae_reward_input": ("last_patch", "reward_token"),
+            "critic_dist": ("mse", "gaussian"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -193,6 +208,8 @@ class MWMConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         if self.reward_norm_momentum is not None and not 0.0 <= self.reward_norm_momentum < 1.0:
             raise ValueError(f"reward_norm_momentum must be in [0, 1) or None, got {self.reward_norm_momentum!r}")
+        if not self.head_out_scale > 0:
+            raise ValueError(f"head_out_scale must be > 0, got {self.head_out_scale!r}")
         if not self.mlp_ratio > 0 or not self.actor_min_std > 0:
             raise ValueError(f"mlp_ratio and actor_min_std must be > 0, got {self.mlp_ratio!r}, {self.actor_min_std!r}")
         if self.actor_std_form == "mwm" and not self.actor_min_std <= self.actor_max_std:

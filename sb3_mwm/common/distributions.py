@@ -59,10 +59,14 @@ def _normal_pdf(x: torch.Tensor) -> torch.Tensor:
 
 
 class TruncatedNormal:
-    """Normal(loc, scale) truncated to ``[low, high]``, with reparameterised samples (inverse CDF)."""
+    """Normal(loc, scale) truncated to ``[low, high]``, with reparameterised samples (inverse CDF).
 
-    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, low: float = -1.0, high: float = 1.0):
-        self.loc, self.scale, self.low, self.high = loc, scale, low, high
+    ``clip > 0`` moves samples at least ``clip`` inside the bounds with a straight-through gradient
+    (danijar/dreamerv2's ``TruncNormalDist``).
+    """
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, low: float = -1.0, high: float = 1.0, clip=0.0):
+        self.loc, self.scale, self.low, self.high, self.clip = loc, scale, low, high, clip
         self._alpha = (low - loc) / scale
         self._beta = (high - loc) / scale
         self._cdf_alpha = _normal_cdf(self._alpha)
@@ -73,8 +77,10 @@ class TruncatedNormal:
         eps = torch.finfo(self.loc.dtype).eps
         uniform = torch.rand_like(self.loc)
         u = (self._cdf_alpha + uniform * self._z).clamp(eps, 1 - eps)
-        x = self.loc + self.scale * _SQRT2 * torch.erfinv(2 * u - 1)
-        return x.clamp(self.low, self.high)
+        x = (self.loc + self.scale * _SQRT2 * torch.erfinv(2 * u - 1)).clamp(self.low, self.high)
+        if self.clip:
+            x = x + (x.clamp(self.low + self.clip, self.high - self.clip) - x).detach()
+        return x
 
     def mode(self) -> torch.Tensor:
         """The most likely value: ``loc`` clipped to the bounds."""

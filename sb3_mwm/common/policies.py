@@ -98,6 +98,7 @@ class DreamerPolicy(BasePolicy):
             "clip": config.grad_clip,
             "grad_scaling": config.amp == "fp16",
         }
+        common["decay_all"] = not config.decay_kernels_only
         self.model_optimizer = ModuleOptimizer(
             "model", [self.world_model], config.model_lr, weight_decay=config.model_weight_decay, **common
         )

@@ -51,8 +51,9 @@ class WorldModel(nn.Module):
             img_in_activation=config.img_in_activation,
         )
         feature = self.rssm.feature_size
-        self.reward_head = MLP(feature, 1, config.units, config.mlp_layers)
-        self.discount_head = MLP(feature, 1, config.units, config.mlp_layers) if config.discount_head else None
+        head = {"units": config.units, "layers": config.mlp_layers, "out_scale": config.head_out_scale}
+        self.reward_head = MLP(feature, 1, **head)
+        self.discount_head = MLP(feature, 1, **head) if config.discount_head else None
 
     def reward(self, feature: torch.Tensor) -> torch.Tensor:
         """Predicted reward (the head's mode: symexp of its output for the symlog head): (...) from (..., F)."""

@@ -23,6 +23,9 @@ DREAMERV2_OVERRIDES: dict[str, Any] = {
     "actor_lr": 8e-5,  # actor_opt lr (dmc_vision; APV defaults)
     "critic_lr": 8e-5,  # critic_opt lr (dmc_vision; APV defaults)
     "pretrain_updates": 100,  # pretrain (dmc_vision; APV defaults)
+    "head_out_scale": 1.0,  # DistLayer's `out`: Keras' Glorot default (nets.py; no outscale)
+    "critic_dist": "gaussian",  # critic dist: mse = Normal(out, 1), half the squared error
+    "decay_kernels_only": False,  # Optimizer wd_pattern default '.*': every weight decays
 }
 # The tiny test preset raises every learning rate for short CI runs; there DreamerV2 keeps the preset's.
 _PRESET_KEEPS = {"tiny": ("actor_lr", "critic_lr")}
