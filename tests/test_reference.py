@@ -2,8 +2,8 @@
 
 ``tests/data/reference_<method>_tiny.npz`` is the authors' side of the reference check at ``tiny`` size (MWM:
 ``younggyoseo/MWM``; DreamerV2: ``danijar/dreamerv2``): their initial weights, batches and random draws, and the
-metrics, intermediate tensors, gradients and weights of their updates. Rebuilt by
-``python benchmarks/reference_check/run.py --algos <method> --sizes tiny --golden tests/data/reference_<method>_tiny.npz``.
+metrics, intermediate tensors, gradients and weights of their updates. Rebuilt by ``python
+benchmarks/reference_check/run.py --algos <method> --sizes tiny --golden tests/data/reference_<method>_tiny.npz``.
 """
 
 from __future__ import annotations
