@@ -340,7 +340,8 @@ class _Probe:
             return torch.cat([self.policy.autoencoder.features(chunk) for chunk in self.frames.split(256)]).float()
 
     def ae_update(self) -> dict[str, torch.Tensor]:
-        frames, reward = self.replay.sample_frames(self.policy.config.ae_batch_size)
+        config = self.policy.config
+        frames, reward = self.replay.sample_frames(config.ae_batch_size, config.ae_window)
         return self.policy.autoencoder_update(torch.from_numpy(frames), torch.from_numpy(reward))
 
     def wm_update(self) -> dict[str, torch.Tensor]:

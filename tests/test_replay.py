@@ -113,6 +113,21 @@ def test_sample_frames():
     assert frames.shape == (32, 3, 64, 64) and frames.dtype == np.uint8 and rewards.shape == (32,)
 
 
+def test_sample_frames_in_windows_as_the_authors_ae_batches():
+    """Frames as consecutive steps of world-model windows: runs of ``window`` steps of one episode, favouring
+    its end as the windows do: of 101 steps the last 10 hold 0.15 of the frames, uniform frames 0.10)."""
+    buffer = SequenceReplayBuffer(5000, OBS, ACT, storage="memory", seed=0)
+    fill(buffer, [[100] * 4])
+    frames, rewards = buffer.sample_frames(20_000, window=10)
+    assert frames.shape == (20_000, 3, 64, 64) and rewards.shape == (20_000,)
+    episode, step = frames[:, 0, 0, 0].reshape(2000, 10), frames[:, 0, 0, 1].reshape(2000, 10)
+    assert (episode == episode[:, :1]).all() and (np.diff(step.astype(int), axis=1) == 1).all()
+    late = (step >= 91).mean()
+    uniform = (buffer.sample_frames(20_000)[0][:, 0, 0, 1] >= 91).mean()
+    assert 0.13 < late < 0.17 and 0.08 < uniform < 0.12
+    assert buffer.sample_frames(25, window=10)[0].shape[0] == 25  # a last window cut short
+
+
 @pytest.mark.parametrize("storage", ["memory", "device"])
 def test_memory_estimate_checked_before_allocation(storage):
     with pytest.raises(MemoryError, match="replay_storage='disk'"):

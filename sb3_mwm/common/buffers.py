@@ -256,6 +256,13 @@ class SequenceReplayBuffer:
 
     def sample(self, batch_size: int, length: int) -> SequenceBatch:
         """(batch_size, length) windows; ``is_first`` is set on each window's first step."""
+        rows, columns = self._window_rows(batch_size, length)
+        batch = {name: self.data[name][rows, columns] for name in _FIELDS}
+        batch["is_first"][:, 0] = True
+        return SequenceBatch(**batch)
+
+    def _window_rows(self, batch_size: int, length: int):
+        """The (row, env) indices of ``batch_size`` windows of ``length`` steps: (B, T) and (B, 1)."""
         envs, starts, ends = self._episodes(length)
         pick = self.rng.integers(len(envs), size=batch_size)
         env, start, end = envs[pick], starts[pick], ends[pick]
@@ -273,12 +280,19 @@ class SequenceReplayBuffer:
         columns = env[:, None]
         if self.storage == "device":
             rows, columns = self._tensor(rows), self._tensor(columns)  # the only transfer: the indices
-        batch = {name: self.data[name][rows, columns] for name in _FIELDS}
-        batch["is_first"][:, 0] = True
-        return SequenceBatch(**batch)
+        return rows, columns
 
-    def sample_frames(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-        """``batch_size`` single frames drawn uniformly, with their rewards: ((B, C, H, W), (B,))."""
+    def sample_frames(self, batch_size: int, window: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``batch_size`` frames with their rewards: ((B, C, H, W), (B,)).
+
+        Drawn uniformly by default; with ``window``, as the consecutive steps of ``ceil(B / window)`` windows
+        of ``window`` steps drawn as :meth:`sample` draws them (the authors' AE batches: their chunks of the
+        stream of world-model sequences, which favours episode ends with ``prioritize_ends``).
+        """
+        if window is not None:
+            rows, columns = self._window_rows(-(-batch_size // window), window)
+            frames, reward = self.data["observation"][rows, columns], self.data["reward"][rows, columns]
+            return frames.reshape(-1, *frames.shape[2:])[:batch_size], reward.reshape(-1)[:batch_size]
         low, high = self._valid_range()
         sizes = high - low
         if sizes.sum() == 0:

@@ -67,6 +67,11 @@ class MWMConfig:
     """Frames per AE update (the official code: 32 sequences x 32 frames)."""
     ae_init_updates: int = 5000
     """AE-only updates right after random exploration."""
+    ae_batch_from: str = "windows"
+    """Where the AE's frames come from: ``"windows"`` the consecutive steps of world-model windows
+    (``batch_length`` long, drawn with ``prioritize_ends``), ``ae_batch_size / batch_length`` of them (the
+    authors' code: 32 chunks of 32 steps from the stream of 50-step sequences); ``"frames"`` single frames drawn
+    uniformly (the paper's text: "a random minibatch")."""
 
     # --- World model (paper §4.2, appendix E.2) ---
     wm_input: str = "all"
@@ -191,6 +196,7 @@ class MWMConfig:
             "actor_std_form": ("mwm", "dreamerv2"),
             "ae_reward_input": ("last_patch", "reward_token"),
             "critic_dist": ("mse", "gaussian"),
+            "ae_batch_from": ("windows", "frames"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -254,6 +260,11 @@ class MWMConfig:
         if unknown:
             raise TypeError(f"Unknown MWM option(s) {unknown}; known options: {sorted(known)}")
         return dataclasses.replace(self, **overrides)
+
+    @property
+    def ae_window(self) -> int | None:
+        """The window length the AE's frames are drawn in (``ae_batch_from="windows"``), else ``None``."""
+        return self.batch_length if self.ae_batch_from == "windows" else None
 
     @property
     def grid(self) -> int:

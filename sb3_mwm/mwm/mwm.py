@@ -85,7 +85,7 @@ class MWM(DreamerAlgorithm):
         self.ae_initialized = True
 
     def _autoencoder_update(self, timings: dict[str, float]) -> dict[str, torch.Tensor]:
-        frames, reward = self.replay_buffer.sample_frames(self.config.ae_batch_size)
+        frames, reward = self.replay_buffer.sample_frames(self.config.ae_batch_size, self.config.ae_window)
         batch = self._to_device({"frames": frames, "reward": reward})
         metrics = self._timed("ae", timings, self.policy.autoencoder_update, batch["frames"], batch["reward"])
         self.n_ae_updates += 1
