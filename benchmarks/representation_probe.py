@@ -108,8 +108,9 @@ def cpu_labels(records: list[dict]) -> dict[str, str]:
 
 
 def table(records: list[dict]) -> str:
-    """The markdown table of every record, a row per (task, variant, precision, mode), below the CPUs' legend:
-    the seconds an update took carry their CPU's letter (``cpu_labels``)."""
+    """The markdown table of every record, a row per (task, variant, precision, mode, commit), below the CPUs'
+    legend: the seconds an update took carry their CPU's letter (``cpu_labels``); the last column is the commit
+    of the code that ran."""
     labels = cpu_labels(records)
     lines = [
         "CPUs: " + "; ".join(f"{label}: {model}" for model, label in labels.items()) + ".",
@@ -118,10 +119,11 @@ def table(records: list[dict]) -> str:
         "target explained | reward R² filtering | open loop "
         + " / ".join(map(str, OPEN_LOOP_STEPS))
         + " | reward R², trained-on episodes | linear readout R²: embedding / latent | AE reward head R² "
-        "| s / update (CPU) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| s / update (CPU) | commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for record in sorted(records, key=lambda r: (r["task"], r.get("replay_kind", "mixed"), r["variant"], r["amp"])):
+    order = lambda r: (r["task"], r.get("replay_kind", "mixed"), r["variant"], r["amp"], r["environment"]["git_commit"])  # noqa: E731
+    for record in sorted(records, key=order):
         for mode, row in record["summary"].items():
             loop = " / ".join(_cell(row[f"reward_r2_open_loop_{h}"]) for h in OPEN_LOOP_STEPS)
             kl = f"{row['kl_after_settle']:.2f} ({row['kl_min_after_settle']:.2f})"
@@ -132,7 +134,7 @@ def table(records: list[dict]) -> str:
                 f"{row['explained']:.2f} | {row['reward_r2']:.2f} | {loop} | {_cell(row.get('reward_r2_trained'))} | "
                 f"{_cell(row.get('readout_r2_embedding'))} / {_cell(row.get('readout_r2_latent'))} | "
                 f"{_cell(row.get('ae_reward_r2'))} | {row['seconds_per_wm_update']:.2f} "
-                f"({labels[record['environment']['cpu_model']]}) |"
+                f"({labels[record['environment']['cpu_model']]}) | {record['environment']['git_commit'][:7]} |"
             )
     return "\n".join(lines)
 

@@ -39,8 +39,6 @@ from sb3_mwm.mwm.policies import MWMPolicy
 
 ACTION_DIM = 4
 """Meta-World's action size."""
-AUTHORS_ACTION_SLOTS = 50
-"""The authors' RSSM pads every action with zeros to 50 entries (``fill_action_with_zero``)."""
 SIZES = {
     # Our ``tiny`` preset with the AE width its stem (8, 16, 32) needs in the authors' code (width / 8, / 4, / 2).
     "tiny": {"preset": "tiny", "overrides": {"ae_width": 64}, "batch": (4, 8), "ae_batch": (4, 8)},
@@ -399,7 +397,6 @@ def replayed_draws(policy: DreamerPolicy, queues: dict[str, list[np.ndarray]]) -
     original_one_hot = rssm_module.sample_one_hot_straight_through
     original_rsample = TruncatedNormal.rsample
     autoencoder = getattr(policy, "autoencoder", None)
-    original_mask = autoencoder.random_mask if autoencoder is not None else None
 
     def pop(site: str) -> torch.Tensor:
         if not queues.get(site):
@@ -420,7 +417,7 @@ def replayed_draws(policy: DreamerPolicy, queues: dict[str, list[np.ndarray]]) -
         if tuple(noise.shape) != (batch, autoencoder.num_patches):
             raise RuntimeError(f"masking noise {tuple(noise.shape)} for {batch} frames")
         with rand_returns(noise):
-            return original_mask(batch, device, mask_ratio)
+            return type(autoencoder).random_mask(autoencoder, batch, device, mask_ratio)
 
     def one_hot(logits: torch.Tensor) -> torch.Tensor:
         index = pop("onehot")[0].long().unsqueeze(-1)  # (B, S, 1): the class the authors' Gumbel-max drew
@@ -444,7 +441,7 @@ def replayed_draws(policy: DreamerPolicy, queues: dict[str, list[np.ndarray]]) -
         yield
     finally:
         if autoencoder is not None:
-            autoencoder.random_mask = original_mask
+            del autoencoder.random_mask  # the class's method again
         rssm_module.sample_one_hot_straight_through = original_one_hot
         TruncatedNormal.rsample = original_rsample
         torch.rand, torch.rand_like = original_rand, original_rand_like
@@ -511,7 +508,7 @@ def _captured(policy: DreamerPolicy, store: dict[str, torch.Tensor]) -> Iterator
     finally:
         hook.remove()
         torch.nn.utils.clip_grad_norm_ = original_clip
-        rssm.observe, ac.imagine = original_observe, original_imagine
+        del rssm.observe, ac.imagine  # the classes' methods again
         behavior_module.lambda_return = original_lambda
 
 
