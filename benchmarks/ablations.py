@@ -23,7 +23,8 @@ representation probe tests (benchmarks/representation_probe.py): mwm-free-nats-1
 no KL gradient below 1 nat a step) and mwm-paper-ratios (the paper's AE frames per world-model frame,
 the feature weight of 256 channels and a longer AE-only start, at the preset's sizes). mwm-ae-<width>x<depth>
 (width 128, 192, 256 x depth 2, 4) is the probe's AE-size axis: the AE alone resized, the world model as the
-preset's.
+preset's. mwm-ae-frames draws the AE's frames one by one, uniformly (the paper's text), instead of as the
+consecutive steps of world-model windows (the authors' code).
 """
 
 from __future__ import annotations
@@ -92,6 +93,7 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm-free-nats-1": ("mwm", {"free_bits": 1.0}),  # DreamerV3's free nats: no KL gradient below 1 nat a step
     "mwm-paper-ratios": ("mwm", paper_ratios),
     **{f"mwm-ae-{width}x{depth}": ("mwm", ae_size(width, depth)) for width, depth in AE_SIZES},
+    "mwm-ae-frames": ("mwm", {"ae_batch_from": "frames"}),  # the paper's text: AE frames drawn one by one
     "mwm-frozen-transfer": ("mwm", {"freeze_autoencoder": True}),
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),
