@@ -278,3 +278,24 @@ def test_shrink_variants_follow_the_preset_they_change(monkeypatch):
         ablations.variant_overrides("mwm", "small", {"no_such_option": 1})
     with pytest.raises(ValueError, match="mask_ratio must be in"):
         ablations.variant_overrides("mwm-cls", "small", {"mask_ratio": 1.5})
+
+
+def test_ae_size_axis_spans_small_to_the_papers_autoencoder(monkeypatch):
+    """mwm-ae-<width>x<depth>: ``small``'s AE at 128x2, the paper's at 256x4, the stem at width/8, /4, /2 between."""
+    import pathlib
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import ablations
+
+    fields = ("stem_channels", "ae_width", "ae_depth", "ae_decoder_width", "ae_decoder_depth")
+    small, paper = get_config("small"), get_config("metaworld")
+    resized = {
+        size: get_config("small", **ablations.variant_overrides(f"mwm-ae-{size}", "small", {}))
+        for size in ("128x2", "192x4", "256x4")
+    }
+    assert all(getattr(resized["128x2"], f) == getattr(small, f) for f in fields)
+    assert all(getattr(resized["256x4"], f) == getattr(paper, f) for f in fields)
+    assert tuple(resized["192x4"].stem_channels) == (24, 48, 96) and resized["192x4"].ae_decoder_depth == 3
+    assert (resized["192x4"].wm_width, resized["192x4"].deter) == (small.wm_width, small.deter)  # the AE alone
+    assert ablations.variant_overrides("mwm-ae-frames", "small", {}) == {"ae_batch_from": "frames"}
+    MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(**ablations.ae_size(64, 2)))  # builds at any width
