@@ -23,8 +23,10 @@ representation probe tests (benchmarks/representation_probe.py): mwm-free-nats-1
 no KL gradient below 1 nat a step) and mwm-paper-ratios (the paper's AE frames per world-model frame,
 the feature weight of 256 channels and a longer AE-only start, at the preset's sizes). mwm-ae-<width>x<depth>
 (width 128, 192, 256 x depth 2, 4) is the probe's AE-size axis: the AE alone resized, the world model as the
-preset's. mwm-ae-frames draws the AE's frames one by one, uniformly (the paper's text), instead of as the
-consecutive steps of world-model windows (the authors' code).
+preset's. dreamerv2-cnn-36 and dreamerv2-cnn-48 widen DreamerV2's CNN encoder and decoder as the 192- and 256-wide AEs
+widen MWM's (the paper's 48 at 256), so each AE size has its like-for-like baseline. mwm-ae-frames draws the
+AE's frames one by one, uniformly (the paper's text), instead of as the consecutive steps of world-model
+windows (the authors' code).
 """
 
 from __future__ import annotations
@@ -74,6 +76,14 @@ def ae_size(width: int, depth: int) -> dict:
 AE_SIZES = [(width, depth) for width in (128, 192, 256) for depth in (2, 4)]
 """The probe's AE-size axis (variants ``mwm-ae-<width>x<depth>``)."""
 
+
+def cnn_width_for(ae_width: int) -> int:
+    """DreamerV2's CNN depth widened as MWM's AE is: ``cnn_depth`` 48 at the paper's AE width 256, so 24 at
+    ``small``'s 128 and 36 at 192 (variants ``dreamerv2-cnn-<depth>``, the like-for-like baseline of an
+    ``mwm-ae-<width>x<depth>`` row)."""
+    return 48 * ae_width // 256
+
+
 # A variant's overrides: fixed, or a function of the config it changes (the preset with --config applied).
 VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm": ("mwm", {}),
@@ -98,6 +108,7 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),
     "dreamerv2-vit": ("dreamerv2", {"dreamer_encoder": "vit"}),
+    **{f"dreamerv2-cnn-{cnn_width_for(w)}": ("dreamerv2", {"cnn_depth": cnn_width_for(w)}) for w in (192, 256)},
 }
 TRANSFER = {"mwm-frozen-transfer", "mwm-transfer"}
 

@@ -299,3 +299,9 @@ def test_ae_size_axis_spans_small_to_the_papers_autoencoder(monkeypatch):
     assert (resized["192x4"].wm_width, resized["192x4"].deter) == (small.wm_width, small.deter)  # the AE alone
     assert ablations.variant_overrides("mwm-ae-frames", "small", {}) == {"ae_batch_from": "frames"}
     MWMPolicy(OBS_SPACE, ACTION_SPACE, config=tiny_config(**ablations.ae_size(64, 2)))  # builds at any width
+    # Each AE width has its DreamerV2 widened alike: small's 24 at 128, the paper's 48 at 256.
+    assert ablations.cnn_width_for(small.ae_width) == small.cnn_depth
+    assert ablations.cnn_width_for(paper.ae_width) == paper.cnn_depth
+    widened = get_config("small", **ablations.variant_overrides("dreamerv2-cnn-36", "small", {}))
+    assert ablations.VARIANTS["dreamerv2-cnn-36"][0] == "dreamerv2" and widened.cnn_depth == 36
+    assert (widened.deter, widened.units) == (small.deter, small.units)  # the CNN alone
