@@ -143,6 +143,16 @@ def update_hours_per_500k_env_steps(iteration_ms: float, config) -> float:
     return iterations * iteration_ms / 1000 / 3600
 
 
+def update_hours_of_a_run(iteration_ms: float, ae_ms: float, model_ms: float, config, env_steps: int) -> float:
+    """Hours of training updates in a run of ``env_steps`` env steps: MWM's ``ae_init_updates`` AE-only
+    updates (DreamerV2's ``pretrain_updates`` world-model and actor-critic updates) after the
+    ``learning_starts`` random policy steps, then one iteration every ``train_every`` policy steps (env
+    stepping and acting not included)."""
+    iterations = max(0.0, env_steps / ACTION_REPEAT - config.learning_starts) / config.train_every
+    start = config.ae_init_updates * ae_ms if ae_ms else config.pretrain_updates * model_ms
+    return (iterations * iteration_ms + start) / 1000 / 3600
+
+
 def _minor_faults() -> int:
     """Minor page faults of this process so far (a fresh page of heap the kernel had to zero-fill)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -245,6 +255,14 @@ def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], 
             "warmup_iterations": warmup,
             "minor_faults_per_iteration": faults[key] / args.iterations,
             "update_hours_per_500k_env_steps": update_hours_per_500k_env_steps(iteration_ms, model.config),
+            "update_hours_of_a_run": update_hours_of_a_run(
+                iteration_ms,
+                parts[key].get("ae", 0.0) / args.iterations,
+                (parts[key]["model"] + parts[key]["behavior"]) / args.iterations,
+                model.config,
+                args.run_env_steps,
+            ),
+            "run_env_steps": args.run_env_steps,
             "matmul_gflops": ceiling,
             "parameters": sum(p.numel() for p in model.policy.parameters()),
         }
@@ -428,6 +446,8 @@ def _print_table(report: dict, args) -> None:
     for algo in args.algos:
         hours = report[algo]["update_hours_per_500k_env_steps"]
         print(f"{algo}: {hours:.1f} h of updates per 500K env steps (paper, MWM on a GPU: 5.5 h in all)")
+        run = report[algo]
+        print(f"{algo}: {run['update_hours_of_a_run']:.2f} h of updates in a {run['run_env_steps']}-env-step run")
 
 
 def write_report(path: str | None, report: dict) -> None:
@@ -472,6 +492,12 @@ def main(argv=None) -> None:
         action="store_true",
         help="CPU: profile one more iteration and split its time into products (forward, weight and input "
         "gradients, with their GFLOP/s) and everything else, per update",
+    )
+    parser.add_argument(
+        "--run-env-steps",
+        type=int,
+        default=50_000,
+        help="env steps of the run whose update hours are reported (the AE-only start and every iteration)",
     )
     parser.add_argument("--episodes", type=int, default=4, help="synthetic episodes in the replay")
     parser.add_argument("--episode-length", type=int, default=250)

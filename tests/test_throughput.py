@@ -55,6 +55,12 @@ def test_throughput_benchmark_writes_its_table_and_json(throughput, tmp_path, ca
             500_000 / 2 / 2 * result["iteration_ms"] / 1000 / 3600  # tiny preset: an iteration every 2 steps
         )
     assert report["mwm"]["ae_ms"] > 0 and report["dreamerv2"]["ae_ms"] == 0
+    # A 50K-env-step run (the default): (25 000 - 500 random steps) / 2 iterations, and MWM's 100 AE-only
+    # updates (tiny) or DreamerV2's pretraining updates.
+    mwm, dreamerv2 = report["mwm"], report["dreamerv2"]
+    assert mwm["run_env_steps"] == 50_000
+    assert mwm["update_hours_of_a_run"] == pytest.approx((12_250 * mwm["iteration_ms"] + 100 * mwm["ae_ms"]) / 3.6e6)
+    assert dreamerv2["update_hours_of_a_run"] >= 12_250 * dreamerv2["iteration_ms"] / 3.6e6
     for algo in ("mwm", "dreamerv2"):
         assert 1 <= report[algo]["warmup_iterations"] <= 10 and report[algo]["minor_faults_per_iteration"] >= 0
         assert report[algo]["iteration_ms"] == report[algo]["iteration_ms_per_round"][0]
