@@ -2,6 +2,7 @@
 
     python benchmarks/representation_probe.py --tasks door-lock reach --variants mwm dreamerv2 --amp none bf16
     python benchmarks/representation_probe.py --tasks door-lock --variants mwm-paper-ratios --ae-updates 4000
+    python benchmarks/representation_probe.py --tasks door-lock --variants mwm-ae-192x2 -c ae_batch_size=256
     python benchmarks/representation_probe.py --tasks door-lock --replay-kwarg episodes_per_level=0   # prefill only
     python benchmarks/representation_probe.py --table-only     # probe.md from the records in --out
 
@@ -10,12 +11,14 @@ runs' 5 000-step random prefill plus episodes of Meta-World's scripted policy at
 and held-out episodes of the same kinds. For each variant (``benchmarks/ablations.py``'s names) and
 precision, MWM's AE trains alone for its AE-only budget, then a fresh world model trains for
 ``--wm-updates`` on its tokens, with the AE frozen and with it training on; DreamerV2's world model trains
-as many updates on the pixels. ``--replay-kwarg episodes_per_level=0`` trains on the random prefill alone (the
-held-out episodes keep the scripted ones); ``episodes_per_level=15`` gives
-the world model three times the scripted episodes (replay ``mixed-15``). Each configuration writes
-``records/<task>_<replay>_<variant>_<amp>.json`` (command,
-config, CPU, commit, the replay's episodes, every measurement) and is skipped when its record exists;
-``probe.md`` is the table of every record, ``probe.png`` its KL curves. See :mod:`sb3_mwm.probe` for the measures.
+as many updates on the pixels. ``-c KEY=VALUE`` changes a config field on top of the variant's, and the row
+is named after both (``mwm-ae-192x2+ae_batch_size=256``; ``+ae-updates=4000`` where ``--ae-updates`` changes
+an AE's budget). ``--replay-kwarg episodes_per_level=0`` trains on the random prefill alone (the held-out
+episodes keep the scripted ones); ``episodes_per_level=15`` gives the world model three times the scripted
+episodes (replay ``mixed-15``). Each configuration writes ``records/<task>_<replay>_<row>_<amp>.json``
+(command, config, CPU, commit, the replay's episodes, every measurement) and is skipped when its record
+exists; ``probe.md`` is the table of every record, ``probe.png`` its KL curves. See :mod:`sb3_mwm.probe` for the
+measures.
 """
 
 from __future__ import annotations
@@ -53,6 +56,14 @@ def parse_args(argv=None):
     parser.add_argument("--preset", default="small")
     parser.add_argument("--amp", nargs="+", default=["none"], choices=["none", "bf16"], help="precisions to probe")
     parser.add_argument("--ae-updates", type=int, default=None, help="AE-only updates (default: the config's)")
+    parser.add_argument(
+        "-c",
+        "--config",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a config field on top of each variant's (the row is named after it)",
+    )
     parser.add_argument("--wm-updates", type=int, default=1500)
     parser.add_argument("--log-every", type=int, default=100)
     parser.add_argument("--modes", nargs="+", default=["frozen", "training"], choices=["frozen", "training"])
@@ -95,6 +106,15 @@ def replay_kind(spec: ProbeReplaySpec) -> str:
     if spec.heldout_seed is not None:
         kind = f"{kind}-heldout{spec.heldout_seed}"
     return kind if spec.seed == defaults.seed else f"{kind}-seed{spec.seed}"
+
+
+def row_name(variant: str, config: dict, ae_updates: int | None = None) -> str:
+    """The row's name: the variant, then each ``--config`` field, then ``--ae-updates`` where it changed an AE's
+    budget (``ae_updates``: None otherwise)."""
+    parts = [variant, *(f"{key}={value}" for key, value in config.items())]
+    if ae_updates is not None:
+        parts.append(f"ae-updates={ae_updates}")
+    return "+".join(parts).replace(" ", "")
 
 
 def _cell(value, digits: int = 2) -> str:
@@ -222,20 +242,31 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     (out / "records").mkdir(parents=True, exist_ok=True)
     command = command_line("benchmarks/representation_probe.py", argv)
+    from sb3_mwm.common.config import get_config, parse_overrides
+
+    try:
+        config = parse_overrides(args.config)
+        for variant in args.variants:  # an unknown field or value stops the script before any replay is built
+            variant_overrides(variant, args.preset, config)
+    except (TypeError, ValueError) as error:
+        raise SystemExit(f"--config: {error}") from error
     for task in args.tasks:
         spec = replay_spec(task, args.seed, args.replay_kwarg)
         folder = build_probe_replay(spec, args.cache)
         episodes = json.loads((folder / "episodes.json").read_text())
         for variant in args.variants:
             algo = VARIANTS[variant][0]
+            budget = get_config(args.preset, **variant_overrides(variant, args.preset, config)).ae_init_updates
+            changed = algo == "mwm" and args.ae_updates not in (None, budget)
+            name = row_name(variant, config, args.ae_updates if changed else None)
             for amp in args.amp:
                 resolved = resolve_amp(amp, "cpu")
-                path = out / "records" / f"{task}_{replay_kind(spec)}_{variant}_{resolved}.json"
+                path = out / "records" / f"{task}_{replay_kind(spec)}_{name}_{resolved}.json"
                 if path.exists():
                     print(f"{path.name}: recorded; skipped")
                     continue
-                overrides = {**variant_overrides(variant, args.preset, {}), "amp": resolved}
-                print(f"{task} {variant} {resolved}", flush=True)
+                overrides = {**variant_overrides(variant, args.preset, config), "amp": resolved}
+                print(f"{task} {name} {resolved}", flush=True)
                 result = run_probe(
                     folder,
                     algo,
@@ -250,7 +281,8 @@ def main(argv=None) -> None:
                 record = {
                     "task": task,
                     "replay_kind": replay_kind(spec),
-                    "variant": variant,
+                    "variant": name,
+                    "base_variant": variant,
                     "algo": algo,
                     "amp": resolved,
                     "preset": args.preset,

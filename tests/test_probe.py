@@ -194,14 +194,17 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
         args += ["--replay-kwarg", f"{field}={value}"]
     representation_probe.main(args)
     records = sorted(path.name for path in (tmp_path / "records").glob("*.json"))
-    assert records == ["reach_mixed-1_dreamerv2_none.json", "reach_mixed-1_mwm-free-nats-1_none.json"]
-    record = json.loads((tmp_path / "records" / "reach_mixed-1_mwm-free-nats-1_none.json").read_text())
+    # --ae-updates 4 changes MWM's AE-only budget (tiny: 100), not DreamerV2's: only MWM's row says so.
+    mwm_name = "reach_mixed-1_mwm-free-nats-1+ae-updates=4_none.json"
+    assert records == ["reach_mixed-1_dreamerv2_none.json", mwm_name]
+    record = json.loads((tmp_path / "records" / mwm_name).read_text())
     assert record["overrides"] == {"free_bits": 1.0, "amp": "none"} and record["result"]["config"]["free_bits"] == 1.0
+    assert record["variant"] == "mwm-free-nats-1+ae-updates=4" and record["base_variant"] == "mwm-free-nats-1"
     assert record["command"].startswith("python benchmarks/representation_probe.py --tasks reach")
     assert record["environment"]["cpu_model"] and record["replay"]["spec"]["episode_length"] == 25
     table = (tmp_path / "probe.md").read_text()
     assert "(probe.png)" in table and (tmp_path / "probe.png").stat().st_size > 1000
-    assert "| reach | mixed-1 | mwm-free-nats-1 | none | frozen |" in table
+    assert "| reach | mixed-1 | mwm-free-nats-1+ae-updates=4 | none | frozen |" in table
     assert "| reach | mixed-1 | dreamerv2 | none | pixels |" in table
     cpu = record["environment"]["cpu_model"]
     assert f"CPUs: A: {cpu}." in table and table.count(" (A) |") == 2
@@ -210,6 +213,14 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     capsys.readouterr()
     representation_probe.main(args)  # every record exists: nothing trains
     assert capsys.readouterr().out.count("recorded; skipped") == 2
+    # -c KEY=VALUE: a config field on top of the variant's, in the row's name; a bad one stops before any run.
+    extra = ["--variants", "mwm", "-c", "ae_batch_size=16", "-c", "ae_batch_from=frames"]
+    representation_probe.main([*args, *extra])
+    name = "reach_mixed-1_mwm+ae_batch_size=16+ae_batch_from=frames+ae-updates=4_none.json"
+    record = json.loads((tmp_path / "records" / name).read_text())
+    assert record["result"]["config"]["ae_batch_size"] == 16 and record["overrides"]["ae_batch_from"] == "frames"
+    with pytest.raises(SystemExit, match="--config"):
+        representation_probe.main([*args, "-c", "ae_batch_sise=16"])
 
 
 def test_replay_kind_names_the_replay_by_its_scripted_episodes():
