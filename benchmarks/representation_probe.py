@@ -27,6 +27,7 @@ import argparse
 import itertools
 import json
 import pathlib
+import re
 import sys
 
 import torch
@@ -159,6 +160,59 @@ def table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def runs_current_config(record: dict) -> bool:
+    """Whether the record's resolved config is what its algorithm, preset and overrides resolve to in this code: a
+    record made before a default changed (or a field was added or removed) is not."""
+    import dataclasses
+
+    from sb3_mwm import ALGORITHMS
+    from sb3_mwm.common.config import get_config
+
+    preset = record["preset"]
+    defaults = ALGORITHMS[record["algo"]].preset_defaults(preset)
+    try:
+        now = dataclasses.asdict(get_config(preset, **{**defaults, **record["overrides"]}))
+    except (TypeError, ValueError):
+        return False
+    return json.loads(json.dumps(now)) == record["result"]["config"]  # tuples as JSON lists
+
+
+def draws_table(records: list[dict]) -> str:
+    """The rows of this code's configs (:func:`runs_current_config`) over their draws: one line per task, replay
+    (its seed left out), row, precision and mode, with the held-out reward R² of each ``--seed`` and the means."""
+    groups: dict[tuple, list[dict]] = {}
+    for record in records:
+        if not runs_current_config(record):
+            continue
+        settings = record["settings"]
+        replay = re.sub(r"-seed\d+$", "", record.get("replay_kind", "mixed"))
+        for mode, row in record["summary"].items():
+            key = (record["task"], replay, record["variant"], record["amp"], mode, settings["ae_updates"])
+            key += (settings["wm_updates"], settings["settle"])
+            groups.setdefault(key, []).append({**row, "seed": settings["seed"]})
+    lines = [
+        "| task | replay | row | precision | world model on | reward R² held out, by seed | mean | "
+        f"open loop {OPEN_LOOP_STEPS[-1]}, mean | latent readout R², mean | KL, mean | s / update, median |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key, rows in sorted(groups.items()):
+        rows = sorted(rows, key=lambda row: row["seed"])
+        by_seed = ", ".join(f"{row['seed']}: {row['reward_r2']:.2f}" for row in rows)
+
+        def mean(field: str, rows=rows) -> float | None:
+            values = [row[field] for row in rows if row.get(field) is not None]
+            return sum(values) / len(values) if values else None
+
+        seconds = sorted(row["seconds_per_wm_update"] for row in rows)[len(rows) // 2]
+        task, replay, variant, amp, mode = key[:5]
+        lines.append(
+            f"| {task} | {replay} | {variant} | {amp} | {mode} | {by_seed} | {mean('reward_r2'):.2f} | "
+            f"{_cell(mean(f'reward_r2_open_loop_{OPEN_LOOP_STEPS[-1]}'))} | {_cell(mean('readout_r2_latent'))} | "
+            f"{mean('kl_after_settle'):.2f} | {seconds:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def plot_probe(records: list[dict], path: pathlib.Path) -> None:
     """Per task and replay, the KL a step (top) and the share of the target's frame-dependent variance the
     decoder predicts (bottom) over the world-model updates, a line per variant, precision and mode."""
@@ -225,6 +279,14 @@ def write_table(out: pathlib.Path) -> str:
             table(records),
             "",
             "![KL and target explained over the world-model updates](probe.png)",
+            "",
+            "## This code's rows over their draws",
+            "",
+            "The records whose config is what their variant resolves to in this code (a default changed since "
+            "leaves a record out), grouped over `--seed` (each seed draws its own replay, model and batches); the "
+            "probe moves by ±0.1-0.25 between processes, so one draw is a hint, not a measurement.",
+            "",
+            draws_table(records),
             "",
         ]
     )

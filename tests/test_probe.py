@@ -208,8 +208,9 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     assert "| reach | mixed-1 | dreamerv2 | none | pixels |" in table
     cpu = record["environment"]["cpu_model"]
     assert f"CPUs: A: {cpu}." in table and table.count(" (A) |") == 2
-    header, rule, *rows = [line for line in table.splitlines() if line.startswith("|")]
-    assert all(line.count("|") == header.count("|") for line in (rule, *rows))
+    for section in table.split("## "):  # the table of every record, then this code's rows over their draws
+        header, rule, *rows = [line for line in section.splitlines() if line.startswith("|")]
+        assert rows and all(line.count("|") == header.count("|") for line in (rule, *rows))
     capsys.readouterr()
     representation_probe.main(args)  # every record exists: nothing trains
     assert capsys.readouterr().out.count("recorded; skipped") == 2
@@ -221,6 +222,17 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     assert record["result"]["config"]["ae_batch_size"] == 16 and record["overrides"]["ae_batch_from"] == "frames"
     with pytest.raises(SystemExit, match="--config"):
         representation_probe.main([*args, "-c", "ae_batch_sise=16"])
+    # Over draws: a second seed joins its row; a record whose config this code no longer resolves to is left out.
+    seed1 = json.loads(json.dumps(record))
+    seed1["settings"]["seed"], seed1["replay_kind"] = 1, "mixed-1-seed1"
+    seed1["summary"]["frozen"]["reward_r2"] = 0.5
+    stale = json.loads(json.dumps(record))
+    stale["result"]["config"]["adam_eps_hat"] = not stale["result"]["config"]["adam_eps_hat"]
+    assert representation_probe.runs_current_config(record) and not representation_probe.runs_current_config(stale)
+    draws = representation_probe.draws_table([record, seed1, stale]).splitlines()[2:]
+    r2 = record["summary"]["frozen"]["reward_r2"]
+    assert len(draws) == 1 and f"| 0: {r2:.2f}, 1: 0.50 | {(r2 + 0.5) / 2:.2f} |" in draws[0]
+    assert "over their draws" in (tmp_path / "probe.md").read_text()
 
 
 def test_replay_kind_names_the_replay_by_its_scripted_episodes():
