@@ -28,6 +28,7 @@ import itertools
 import json
 import pathlib
 import re
+import statistics
 import sys
 
 import torch
@@ -203,7 +204,7 @@ def draws_table(records: list[dict]) -> str:
             values = [row[field] for row in rows if row.get(field) is not None]
             return sum(values) / len(values) if values else None
 
-        seconds = sorted(row["seconds_per_wm_update"] for row in rows)[len(rows) // 2]
+        seconds = statistics.median(row["seconds_per_wm_update"] for row in rows)
         task, replay, variant, amp, mode = key[:5]
         lines.append(
             f"| {task} | {replay} | {variant} | {amp} | {mode} | {by_seed} | {mean('reward_r2'):.2f} | "
