@@ -108,7 +108,7 @@ VARIANTS: dict[str, tuple[str, dict | Callable[[MWMConfig], dict]]] = {
     "mwm-transfer": ("mwm", {}),
     "dreamerv2": ("dreamerv2", {}),
     "dreamerv2-vit": ("dreamerv2", {"dreamer_encoder": "vit"}),
-    **{f"dreamerv2-cnn-{cnn_width_for(w)}": ("dreamerv2", {"cnn_depth": cnn_width_for(w)}) for w in (192, 256)},
+    **{f"dreamerv2-cnn-{depth}": ("dreamerv2", {"cnn_depth": depth}) for depth in map(cnn_width_for, (192, 256))},
 }
 TRANSFER = {"mwm-frozen-transfer", "mwm-transfer"}
 

@@ -24,6 +24,7 @@ measures.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import pathlib
@@ -37,7 +38,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))  # ablations.py
 
 from ablations import VARIANTS, variant_overrides  # noqa: E402
 
+from sb3_mwm import ALGORITHMS  # noqa: E402
 from sb3_mwm.benchmarking import command_line, environment_record, write_record  # noqa: E402
+from sb3_mwm.common.config import get_config, parse_overrides  # noqa: E402
 from sb3_mwm.common.precision import resolve_amp  # noqa: E402
 from sb3_mwm.probe import (  # noqa: E402
     OPEN_LOOP_STEPS,
@@ -83,8 +86,6 @@ def parse_args(argv=None):
 
 def replay_spec(task: str, seed: int, pairs: list[str]) -> ProbeReplaySpec:
     """The replay of ``task`` with ``--replay-kwarg`` fields."""
-    from sb3_mwm.common.config import parse_overrides
-
     fields = parse_overrides(pairs)
     if "noise_levels" in fields:
         fields["noise_levels"] = tuple(fields["noise_levels"])
@@ -164,11 +165,6 @@ def table(records: list[dict]) -> str:
 def runs_current_config(record: dict) -> bool:
     """Whether the record's resolved config is what its algorithm, preset and overrides resolve to in this code: a
     record made before a default changed (or a field was added or removed) is not."""
-    import dataclasses
-
-    from sb3_mwm import ALGORITHMS
-    from sb3_mwm.common.config import get_config
-
     preset = record["preset"]
     defaults = ALGORITHMS[record["algo"]].preset_defaults(preset)
     try:
@@ -305,12 +301,9 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     (out / "records").mkdir(parents=True, exist_ok=True)
     command = command_line("benchmarks/representation_probe.py", argv)
-    from sb3_mwm.common.config import get_config, parse_overrides
-
-    try:
+    try:  # an unknown field or value stops the script before any replay is built
         config = parse_overrides(args.config)
-        for variant in args.variants:  # an unknown field or value stops the script before any replay is built
-            variant_overrides(variant, args.preset, config)
+        resolved_overrides = {variant: variant_overrides(variant, args.preset, config) for variant in args.variants}
     except (TypeError, ValueError) as error:
         raise SystemExit(f"--config: {error}") from error
     for task in args.tasks:
@@ -319,7 +312,7 @@ def main(argv=None) -> None:
         episodes = json.loads((folder / "episodes.json").read_text())
         for variant in args.variants:
             algo = VARIANTS[variant][0]
-            budget = get_config(args.preset, **variant_overrides(variant, args.preset, config)).ae_init_updates
+            budget = get_config(args.preset, **resolved_overrides[variant]).ae_init_updates
             changed = algo == "mwm" and args.ae_updates not in (None, budget)
             name = row_name(variant, config, args.ae_updates if changed else None)
             for amp in args.amp:
@@ -328,7 +321,7 @@ def main(argv=None) -> None:
                 if path.exists():
                     print(f"{path.name}: recorded; skipped")
                     continue
-                overrides = {**variant_overrides(variant, args.preset, config), "amp": resolved}
+                overrides = {**resolved_overrides[variant], "amp": resolved}
                 print(f"{task} {name} {resolved}", flush=True)
                 result = run_probe(
                     folder,

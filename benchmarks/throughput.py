@@ -238,12 +238,14 @@ def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], 
         tflop = counter.get_total_flops() / 1e12
         iteration_ms = statistics.median(per_iteration[key])
         ceiling = statistics.median(ceilings[key[1]])
+        ae_ms = parts[key].get("ae", 0.0) / args.iterations
+        wm_ms, ac_ms = parts[key]["model"] / args.iterations, parts[key]["behavior"] / args.iterations
         results[key] = {
             "iteration_ms": iteration_ms,
             "iteration_ms_per_round": per_iteration[key],
-            "ae_ms": parts[key].get("ae", 0.0) / args.iterations,
-            "wm_ms": parts[key]["model"] / args.iterations,
-            "ac_ms": parts[key]["behavior"] / args.iterations,
+            "ae_ms": ae_ms,
+            "wm_ms": wm_ms,
+            "ac_ms": ac_ms,
             "tflop_per_iteration": tflop,
             "achieved_gflops": tflop * 1e3 / (iteration_ms / 1000),
             "fraction_of_ceiling": tflop * 1e3 / (iteration_ms / 1000) / ceiling,
@@ -256,11 +258,7 @@ def measure(runs: dict[tuple[str, str], object], args) -> dict[tuple[str, str], 
             "minor_faults_per_iteration": faults[key] / args.iterations,
             "update_hours_per_500k_env_steps": update_hours_per_500k_env_steps(iteration_ms, model.config),
             "update_hours_of_a_run": update_hours_of_a_run(
-                iteration_ms,
-                parts[key].get("ae", 0.0) / args.iterations,
-                (parts[key]["model"] + parts[key]["behavior"]) / args.iterations,
-                model.config,
-                args.run_env_steps,
+                iteration_ms, ae_ms, wm_ms + ac_ms, model.config, args.run_env_steps
             ),
             "run_env_steps": args.run_env_steps,
             "matmul_gflops": ceiling,
@@ -444,9 +442,9 @@ def _print_table(report: dict, args) -> None:
     if "mwm_over_dreamerv2" in report:
         print(f"MWM / DreamerV2 iteration time: {report['mwm_over_dreamerv2']:.2f} (paper: 1.57)")
     for algo in args.algos:
-        hours = report[algo]["update_hours_per_500k_env_steps"]
-        print(f"{algo}: {hours:.1f} h of updates per 500K env steps (paper, MWM on a GPU: 5.5 h in all)")
         run = report[algo]
+        hours = run["update_hours_per_500k_env_steps"]
+        print(f"{algo}: {hours:.1f} h of updates per 500K env steps (paper, MWM on a GPU: 5.5 h in all)")
         print(f"{algo}: {run['update_hours_of_a_run']:.2f} h of updates in a {run['run_env_steps']}-env-step run")
 
 
