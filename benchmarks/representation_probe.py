@@ -210,6 +210,34 @@ def draws_table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def explained_vs_carrying(records: list[dict]) -> str:
+    """Over every record of a task, replay (its seed left out), algorithm and mode with at least 3 rows, whatever
+    their variant or code: how the share of the target the world model explains on held-out frames goes with
+    the held-out reward R² (Pearson's r over the rows), with each quantity's range; empty where no group has 3."""
+    groups: dict[tuple, list[dict]] = {}
+    for record in records:
+        replay = re.sub(r"-seed\d+$", "", record.get("replay_kind", "mixed"))
+        for mode, row in record["summary"].items():
+            groups.setdefault((record["task"], replay, record["algo"], mode), []).append(row)
+    lines = [
+        "| task | replay | algorithm | world model on | rows | target explained | reward R² held out | Pearson r |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (task, replay, algo, mode), rows in sorted(groups.items()):
+        if len(rows) < 3:
+            continue
+        explained, r2 = [row["explained"] for row in rows], [row["reward_r2"] for row in rows]
+        try:
+            r = f"{statistics.correlation(explained, r2):.2f}"
+        except statistics.StatisticsError:  # one of them constant
+            r = "–"
+        lines.append(
+            f"| {task} | {replay} | {algo} | {mode} | {len(rows)} | {min(explained):.2f} to {max(explained):.2f} | "
+            f"{min(r2):.2f} to {max(r2):.2f} | {r} |"
+        )
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def plot_probe(records: list[dict], path: pathlib.Path) -> None:
     """Per task and replay, the KL a step (top) and the share of the target's frame-dependent variance the
     decoder predicts (bottom) over the world-model updates, a line per variant, precision and mode."""
@@ -287,6 +315,20 @@ def write_table(out: pathlib.Path) -> str:
             "",
         ]
     )
+    pattern = explained_vs_carrying(records)
+    if pattern:
+        text += "\n".join(
+            [
+                "",
+                "## Target explained and carrying, over rows",
+                "",
+                "Every record of a task, replay and algorithm (any variant, any code version, any draw) with at "
+                "least 3 rows: a pattern across rows, not a cause (rows differ in more than the target explained).",
+                "",
+                pattern,
+                "",
+            ]
+        )
     plot_probe(records, out / "probe.png")
     (out / "probe.md").write_text(text)
     return text

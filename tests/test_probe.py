@@ -233,6 +233,18 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     r2 = record["summary"]["frozen"]["reward_r2"]
     assert len(draws) == 1 and f"| 0: {r2:.2f}, 1: 0.50 | {(r2 + 0.5) / 2:.2f} |" in draws[0]
     assert "over their draws" in (tmp_path / "probe.md").read_text()
+    # Target explained against carrying: groups of 3+ rows over variants and draws, Pearson's r over their rows.
+    rows = []
+    for seed, (explained, r2) in enumerate([(0.2, 0.6), (0.5, 0.4), (0.9, 0.0)]):
+        row = json.loads(json.dumps(record))
+        row["replay_kind"] = "mixed-1" + (f"-seed{seed}" if seed else "")
+        row["summary"]["frozen"].update(explained=explained, reward_r2=r2)
+        rows.append(row)
+    pattern = representation_probe.explained_vs_carrying([*rows, seed1]).splitlines()[2:]
+    assert len(pattern) == 1 and pattern[0].startswith("| reach | mixed-1 | mwm | frozen | 4 |")
+    assert representation_probe.explained_vs_carrying(rows[:2]) == ""  # 2 rows: no group, no section
+    r = float(representation_probe.explained_vs_carrying(rows).split("|")[-2])
+    assert r == pytest.approx(-0.99, abs=0.01)  # (0.2, 0.6), (0.5, 0.4), (0.9, 0.0)
 
 
 def test_replay_kind_names_the_replay_by_its_scripted_episodes():
