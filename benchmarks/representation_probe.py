@@ -174,6 +174,11 @@ def runs_current_config(record: dict) -> bool:
     return json.loads(json.dumps(now)) == record["result"]["config"]  # tuples as JSON lists
 
 
+def replay_over_draws(record: dict) -> str:
+    """The record's replay name without its ``--seed`` (``mixed-heldout1-seed1`` -> ``mixed-heldout1``)."""
+    return re.sub(r"-seed\d+$", "", record.get("replay_kind", "mixed"))
+
+
 def draws_table(records: list[dict]) -> str:
     """The rows of this code's configs (:func:`runs_current_config`) over their draws: one line per task, replay
     (its seed left out), row, precision and mode, with the held-out reward R² of each ``--seed`` and the means."""
@@ -182,7 +187,7 @@ def draws_table(records: list[dict]) -> str:
         if not runs_current_config(record):
             continue
         settings = record["settings"]
-        replay = re.sub(r"-seed\d+$", "", record.get("replay_kind", "mixed"))
+        replay = replay_over_draws(record)
         for mode, row in record["summary"].items():
             key = (record["task"], replay, record["variant"], record["amp"], mode, settings["ae_updates"])
             key += (settings["wm_updates"], settings["settle"])
@@ -216,7 +221,7 @@ def explained_vs_carrying(records: list[dict]) -> str:
     the held-out reward R² (Pearson's r over the rows), with each quantity's range; empty where no group has 3."""
     groups: dict[tuple, list[dict]] = {}
     for record in records:
-        replay = re.sub(r"-seed\d+$", "", record.get("replay_kind", "mixed"))
+        replay = replay_over_draws(record)
         for mode, row in record["summary"].items():
             groups.setdefault((record["task"], replay, record["algo"], mode), []).append(row)
     lines = [
