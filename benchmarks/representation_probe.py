@@ -292,48 +292,44 @@ def write_table(out: pathlib.Path) -> str:
         raise SystemExit(f"no records/*.json under {out}")
     first = records[0]
     settle = first["settings"]["settle"]
-    text = "\n".join(
-        [
-            "# Representation probe",
-            "",
-            f"Preset `{first['preset']}`; each world model {first['settings']['wm_updates']} updates on the same "
-            f"replay; KL in nats a step averaged over the logs after {settle} updates; target explained: the share "
-            "of the reconstruction target's variance across held-out frames that the decoder predicts while "
-            "filtering; reward R² on the held-out episodes (open loop: after 5 observed steps); linear readout: a "
-            "ridge regression of the reward on the world model's embedding of a frame or on its posterior "
-            "feature, fit on the trained-on episodes and scored on the held-out ones; AE reward head: MWM's AE "
-            "predicting the reward from one unmasked held-out frame. Rebuild: "
-            "`python benchmarks/representation_probe.py --table-only --out " + str(out) + "`; each row's "
-            "command, config, CPU and commit are in `records/`.",
-            "",
-            table(records),
-            "",
-            "![KL and target explained over the world-model updates](probe.png)",
-            "",
-            "## This code's rows over their draws",
-            "",
-            "The records whose config is what their variant resolves to in this code (a default changed since "
-            "leaves a record out), grouped over `--seed` (each seed draws its own replay, model and batches); the "
-            "probe moves by ±0.1-0.25 between processes, so one draw is a hint, not a measurement.",
-            "",
-            draws_table(records),
-            "",
-        ]
-    )
+    lines = [
+        "# Representation probe",
+        "",
+        f"Preset `{first['preset']}`; each world model {first['settings']['wm_updates']} updates on the same "
+        f"replay; KL in nats a step averaged over the logs after {settle} updates; target explained: the share "
+        "of the reconstruction target's variance across held-out frames that the decoder predicts while "
+        "filtering; reward R² on the held-out episodes (open loop: after 5 observed steps); linear readout: a "
+        "ridge regression of the reward on the world model's embedding of a frame or on its posterior "
+        "feature, fit on the trained-on episodes and scored on the held-out ones; AE reward head: MWM's AE "
+        "predicting the reward from one unmasked held-out frame. Rebuild: "
+        "`python benchmarks/representation_probe.py --table-only --out " + str(out) + "`; each row's "
+        "command, config, CPU and commit are in `records/`.",
+        "",
+        table(records),
+        "",
+        "![KL and target explained over the world-model updates](probe.png)",
+        "",
+        "## This code's rows over their draws",
+        "",
+        "The records whose config is what their variant resolves to in this code (a default changed since "
+        "leaves a record out), grouped over `--seed` (each seed draws its own replay, model and batches); the "
+        "probe moves by ±0.1-0.25 between processes, so one draw is a hint, not a measurement.",
+        "",
+        draws_table(records),
+        "",
+    ]
     pattern = explained_vs_carrying(records)
     if pattern:
-        text += "\n".join(
-            [
-                "",
-                "## Target explained and carrying, over rows",
-                "",
-                "Every record of a task, replay and algorithm (any variant, any code version, any draw) with at "
-                "least 3 rows: a pattern across rows, not a cause (rows differ in more than the target explained).",
-                "",
-                pattern,
-                "",
-            ]
-        )
+        lines += [
+            "## Target explained and carrying, over rows",
+            "",
+            "Every record of a task, replay and algorithm (any variant, any code version, any draw) with at least 3 "
+            "rows: a pattern across rows, not a cause (rows differ in more than the target explained).",
+            "",
+            pattern,
+            "",
+        ]
+    text = "\n".join(lines)
     plot_probe(records, out / "probe.png")
     (out / "probe.md").write_text(text)
     return text
