@@ -286,6 +286,46 @@ def plot_probe(records: list[dict], path: pathlib.Path) -> None:
     plt.close(figure)
 
 
+def plot_ae_start(records: list[dict], path: pathlib.Path) -> None:
+    """Per task and replay, the tokens' variance across frames (log scale) over MWM's autoencoder-only
+    updates, a line per row (named by its variant, precision and commit): when the autoencoder starts to
+    tell frames apart, against when the world model starts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for record in records:
+        if record["result"].get("ae"):
+            groups.setdefault((record["task"], record.get("replay_kind", "mixed")), []).append(record)
+    if not groups:
+        return
+    columns = min(3, len(groups))
+    rows = -(-len(groups) // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows), squeeze=False)
+    for index in range(len(groups), rows * columns):
+        axes[divmod(index, columns)].set_visible(False)
+    for index, ((task, replay), group) in enumerate(sorted(groups.items())):
+        axis = axes[divmod(index, columns)]
+        for record in sorted(group, key=lambda r: (r["variant"], r["amp"])):
+            log = record["result"]["ae"]["log"]
+            axis.plot(
+                [entry["updates"] for entry in log],
+                [max(entry["frame_variance"], 1e-4) for entry in log],
+                ls="--" if record["amp"] == "none" else "-",
+                label=f"{record['variant']} {record['amp']} {record['environment'].get('git_commit', '')[:7]}",
+            )
+        axis.set_yscale("log")
+        axis.set_title(f"{task}, {replay} replay", fontsize=9)
+        axis.set_xlabel("autoencoder-only updates")
+        axis.set_ylabel("tokens' variance across frames")
+        axis.legend(fontsize=6)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
 def write_table(out: pathlib.Path) -> str:
     records = [json.loads(path.read_text()) for path in sorted(out.glob("records/*.json"))]
     if not records:
@@ -309,6 +349,17 @@ def write_table(out: pathlib.Path) -> str:
         "",
         "![KL and target explained over the world-model updates](probe.png)",
         "",
+        *(
+            [
+                "MWM's autoencoder-only start, before the world model's first update (a row's token variance at "
+                "start is its last point):",
+                "",
+                "![The tokens' variance across frames over the autoencoder-only updates](probe_ae.png)",
+                "",
+            ]
+            if any(record["result"].get("ae") for record in records)
+            else []
+        ),
         "## This code's rows over their draws",
         "",
         "The records whose config is what their variant resolves to in this code (a default changed since "
@@ -331,6 +382,7 @@ def write_table(out: pathlib.Path) -> str:
         ]
     text = "\n".join(lines)
     plot_probe(records, out / "probe.png")
+    plot_ae_start(records, out / "probe_ae.png")
     (out / "probe.md").write_text(text)
     return text
 

@@ -204,6 +204,7 @@ def test_probe_script_writes_records_and_skips_them(replay, tmp_path, capsys):
     assert record["environment"]["cpu_model"] and record["replay"]["spec"]["episode_length"] == 25
     table = (tmp_path / "probe.md").read_text()
     assert "(probe.png)" in table and (tmp_path / "probe.png").stat().st_size > 1000
+    assert "(probe_ae.png)" in table and (tmp_path / "probe_ae.png").stat().st_size > 1000  # MWM's AE-only start
     assert "| reach | mixed-1 | mwm-free-nats-1+ae-updates=4 | none | frozen |" in table
     assert "| reach | mixed-1 | dreamerv2 | none | pixels |" in table
     cpu = record["environment"]["cpu_model"]
