@@ -243,9 +243,10 @@ def explained_vs_carrying(records: list[dict]) -> str:
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
-def plot_probe(records: list[dict], path: pathlib.Path) -> None:
-    """Per task and replay, the KL a step (top) and the share of the target's frame-dependent variance the
-    decoder predicts (bottom) over the world-model updates, a line per variant, precision and mode."""
+def _replay_panels(records: list[dict], panel_rows: int, height: float):
+    """A figure of one panel per task and replay (``panel_rows`` axes stacked), three panels to a row, the last
+    row's empty ones hidden: the figure and, per panel in order, its (task, replay), its records by variant and
+    precision, and its axes."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -254,20 +255,42 @@ def plot_probe(records: list[dict], path: pathlib.Path) -> None:
     groups: dict[tuple[str, str], list[dict]] = {}
     for record in records:
         groups.setdefault((record["task"], record.get("replay_kind", "mixed")), []).append(record)
-    # One colour per variant and mode in every panel; fp32 dashed, bf16 solid.
-    kinds = sorted({(r["variant"], mode) for r in records for mode in r["result"]["world_model"]})
-    colours = dict(zip(kinds, itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])))
     columns = min(3, len(groups))
     rows = -(-len(groups) // columns)
-    figure, axes = plt.subplots(2 * rows, columns, figsize=(4.2 * columns, 5.2 * rows), squeeze=False)
-    for index in range(len(groups), rows * columns):  # the last row's empty panels
+    figure, axes = plt.subplots(panel_rows * rows, columns, figsize=(4.2 * columns, height * rows), squeeze=False)
+    stacks = []
+    for index in range(rows * columns):
         row, column = divmod(index, columns)
-        axes[2 * row, column].set_visible(False)
-        axes[2 * row + 1, column].set_visible(False)
-    for index, ((task, replay), group) in enumerate(sorted(groups.items())):
-        row, column = divmod(index, columns)
-        top, bottom = axes[2 * row, column], axes[2 * row + 1, column]
-        for record in sorted(group, key=lambda r: (r["variant"], r["amp"])):
+        stacks.append([axes[panel_rows * row + k, column] for k in range(panel_rows)])
+    for stack in stacks[len(groups) :]:
+        for axis in stack:
+            axis.set_visible(False)
+    panels = [
+        (key, sorted(group, key=lambda r: (r["variant"], r["amp"])), stack)
+        for (key, group), stack in zip(sorted(groups.items()), stacks)
+    ]
+    return figure, panels
+
+
+def _save_figure(figure, path: pathlib.Path) -> None:
+    import matplotlib.pyplot as plt
+
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def plot_probe(records: list[dict], path: pathlib.Path) -> None:
+    """Per task and replay, the KL a step (top) and the share of the target's frame-dependent variance the
+    decoder predicts (bottom) over the world-model updates, a line per variant, precision and mode."""
+    figure, panels = _replay_panels(records, panel_rows=2, height=5.2)
+    import matplotlib
+
+    # One colour per variant and mode in every panel; fp32 dashed, bf16 solid.
+    kinds = sorted({(r["variant"], mode) for r in records for mode in r["result"]["world_model"]})
+    colours = dict(zip(kinds, itertools.cycle(matplotlib.rcParams["axes.prop_cycle"].by_key()["color"])))
+    for (task, replay), group, (top, bottom) in panels:
+        for record in group:
             for mode, run in record["result"]["world_model"].items():
                 log = [entry for entry in run["log"] if "kl" in entry]
                 steps = [entry["updates"] for entry in log]
@@ -281,34 +304,19 @@ def plot_probe(records: list[dict], path: pathlib.Path) -> None:
         bottom.set_xlabel("world-model updates")
         bottom.set_ylim(-0.1, 1.0)
         top.legend(fontsize=6)
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    _save_figure(figure, path)
 
 
-def plot_ae_start(records: list[dict], path: pathlib.Path) -> None:
+def plot_ae_start(records: list[dict], path: pathlib.Path) -> bool:
     """Per task and replay, the tokens' variance across frames (log scale) over MWM's autoencoder-only
     updates, a line per row (named by its variant, precision and commit): when the autoencoder starts to
-    tell frames apart, against when the world model starts."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for record in records:
-        if record["result"].get("ae"):
-            groups.setdefault((record["task"], record.get("replay_kind", "mixed")), []).append(record)
-    if not groups:
-        return
-    columns = min(3, len(groups))
-    rows = -(-len(groups) // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.2 * rows), squeeze=False)
-    for index in range(len(groups), rows * columns):
-        axes[divmod(index, columns)].set_visible(False)
-    for index, ((task, replay), group) in enumerate(sorted(groups.items())):
-        axis = axes[divmod(index, columns)]
-        for record in sorted(group, key=lambda r: (r["variant"], r["amp"])):
+    tell frames apart, against when the world model starts. False (and no figure) without an MWM record."""
+    records = [record for record in records if record["result"].get("ae")]
+    if not records:
+        return False
+    figure, panels = _replay_panels(records, panel_rows=1, height=3.2)
+    for (task, replay), group, (axis,) in panels:
+        for record in group:
             log = record["result"]["ae"]["log"]
             axis.plot(
                 [entry["updates"] for entry in log],
@@ -321,9 +329,8 @@ def plot_ae_start(records: list[dict], path: pathlib.Path) -> None:
         axis.set_xlabel("autoencoder-only updates")
         axis.set_ylabel("tokens' variance across frames")
         axis.legend(fontsize=6)
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    _save_figure(figure, path)
+    return True
 
 
 def write_table(out: pathlib.Path) -> str:
@@ -332,6 +339,8 @@ def write_table(out: pathlib.Path) -> str:
         raise SystemExit(f"no records/*.json under {out}")
     first = records[0]
     settle = first["settings"]["settle"]
+    plot_probe(records, out / "probe.png")
+    ae_start_plotted = plot_ae_start(records, out / "probe_ae.png")
     lines = [
         "# Representation probe",
         "",
@@ -357,7 +366,7 @@ def write_table(out: pathlib.Path) -> str:
                 "![The tokens' variance across frames over the autoencoder-only updates](probe_ae.png)",
                 "",
             ]
-            if any(record["result"].get("ae") for record in records)
+            if ae_start_plotted
             else []
         ),
         "## This code's rows over their draws",
@@ -381,8 +390,6 @@ def write_table(out: pathlib.Path) -> str:
             "",
         ]
     text = "\n".join(lines)
-    plot_probe(records, out / "probe.png")
-    plot_ae_start(records, out / "probe_ae.png")
     (out / "probe.md").write_text(text)
     return text
 
